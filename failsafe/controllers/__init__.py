@@ -1,0 +1,39 @@
+"""Birotor controllers, by name.  All share the interface of :mod:`failsafe.controllers.base`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from failsafe.airframe import Airframe
+from failsafe.config import load
+from failsafe.controllers.base import ControlOutput, NonFiniteInput, VehicleState
+from failsafe.controllers.paper_pid import PaperPid, PaperPidGains
+
+REGISTRY = {
+    "paper_pid": (PaperPid, PaperPidGains),
+}
+DEFAULT_CONTROLLER = "paper_pid"
+
+__all__ = ["REGISTRY", "DEFAULT_CONTROLLER", "ControlOutput", "NonFiniteInput", "VehicleState", "make_controller", "load_gains"]
+
+
+def _entry(name: str):
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"controller = {name!r} is not known (allowed: {', '.join(sorted(REGISTRY))})") from None
+
+
+def load_gains(name: str, path: str | Path):
+    """Load the gains file of controller ``name``."""
+    return load(_entry(name)[1], path)
+
+
+def make_controller(name: str, airframe: Airframe, failed_motor: int, gains, dt_s: float):
+    """A fresh controller ``name`` for the birotor left after ``failed_motor`` fails."""
+    cls, gains_cls = _entry(name)
+    if not isinstance(gains, gains_cls):
+        raise TypeError(f"controller {name!r} needs {gains_cls.__name__}, got {type(gains).__name__}")
+    if not (0.0 < dt_s <= 0.1):
+        raise ValueError(f"control period dt_s = {dt_s!r} is out of range (allowed: 0 < dt_s <= 0.1 s)")
+    return cls(airframe, airframe.birotor(failed_motor), gains, dt_s)
