@@ -1,0 +1,117 @@
+"""Time series of a birotor flight, and the Fig. 3-style plots drawn from them.
+
+Both the offline scenario runner and the daemon's flight log fill a
+:class:`FlightRecord`; ``plot_fig3`` draws the paper's panels from either.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
+
+
+@dataclass
+class FlightRecord:
+    """One row per control step.  ``running_motors`` are the birotor's two motors (1-based)."""
+
+    running_motors: tuple[int, int]
+    controlled_angle_name: str = "pitch (arm frame)"
+    uncontrolled_angle_name: str = "roll (arm frame)"
+    t_s: list = field(default_factory=list)
+    pos_ned_m: list = field(default_factory=list)
+    ref_pos_ned_m: list = field(default_factory=list)
+    attitude_error_rad: list = field(default_factory=list)
+    uncontrolled_angle_rad: list = field(default_factory=list)
+    yaw_rate_rad_s: list = field(default_factory=list)
+    motor_cmd_rad_s: list = field(default_factory=list)
+    saturated: list = field(default_factory=list)
+
+    def append(
+        self,
+        t_s,
+        pos_ned_m,
+        ref_pos_ned_m,
+        attitude_error_rad,
+        uncontrolled_angle_rad,
+        yaw_rate_rad_s,
+        motor_cmd_rad_s,
+        saturated,
+    ):
+        self.t_s.append(t_s)
+        self.pos_ned_m.append(tuple(pos_ned_m))
+        self.ref_pos_ned_m.append(tuple(ref_pos_ned_m))
+        self.attitude_error_rad.append(attitude_error_rad)
+        self.uncontrolled_angle_rad.append(uncontrolled_angle_rad)
+        self.yaw_rate_rad_s.append(yaw_rate_rad_s)
+        self.motor_cmd_rad_s.append(tuple(motor_cmd_rad_s))
+        self.saturated.append(bool(saturated))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "t_s": np.asarray(self.t_s, float),
+            "pos_ned_m": np.asarray(self.pos_ned_m, float).reshape(-1, 3),
+            "ref_pos_ned_m": np.asarray(self.ref_pos_ned_m, float).reshape(-1, 3),
+            "attitude_error_rad": np.asarray(self.attitude_error_rad, float),
+            "uncontrolled_angle_rad": np.asarray(self.uncontrolled_angle_rad, float),
+            "yaw_rate_rad_s": np.asarray(self.yaw_rate_rad_s, float),
+            "motor_cmd_rad_s": np.asarray(self.motor_cmd_rad_s, float).reshape(-1, 4),
+            "saturated": np.asarray(self.saturated, bool),
+        }
+
+
+def plot_fig3(record: FlightRecord, out_dir: str | Path, title: str = "") -> list[Path]:
+    """Write the paper's Fig. 3 panels as PNGs: position error norm, controlled-angle
+    error, yaw rate, uncontrolled angle, commanded propeller speeds, 3D path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    a = record.arrays()
+    t = a["t_s"]
+    err = np.linalg.norm(a["ref_pos_ned_m"] - a["pos_ned_m"], axis=1)
+    panels = [
+        ("position_error", "(a) Position error norm", err, "[m]"),
+        ("attitude_error", f"(b) {record.controlled_angle_name} error", np.degrees(a["attitude_error_rad"]), "[deg]"),
+        ("yaw_rate", "(c) Yaw rate", a["yaw_rate_rad_s"], "[rad/s]"),
+        ("uncontrolled_angle", f"(d) {record.uncontrolled_angle_name}", np.degrees(a["uncontrolled_angle_rad"]), "[deg]"),
+    ]
+    paths = []
+    fig, axes = plt.subplots(3, 2, figsize=(11, 11))
+    for ax, (_, label, y, unit) in zip(axes.flat, panels):
+        ax.plot(t, y, lw=0.8)
+        ax.set_title(label)
+        ax.set_xlabel("[s]")
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+    ax = axes.flat[4]
+    for motor, colour in zip(record.running_motors, ("tab:blue", "tab:red")):
+        ax.plot(t, a["motor_cmd_rad_s"][:, motor - 1] * RAD_S_TO_RPM, lw=0.8, color=colour, label=f"propeller {motor}")
+    ax.set_title("(e) Commanded propeller speeds")
+    ax.set_xlabel("[s]")
+    ax.set_ylabel("[rpm]")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    axes.flat[5].remove()
+    ax3 = fig.add_subplot(3, 2, 6, projection="3d")
+    ref, pos = a["ref_pos_ned_m"], a["pos_ned_m"]
+    # plot as (x, y, altitude) like the paper
+    ax3.plot(ref[:, 0], ref[:, 1], -ref[:, 2], color="tab:blue", lw=1.0, label="planned")
+    ax3.plot(pos[:, 0], pos[:, 1], -pos[:, 2], color="tab:red", lw=0.8, label="actual")
+    ax3.set_title("(f) 3D path (x, y, altitude) [m]")
+    ax3.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    p = out / "fig3.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths

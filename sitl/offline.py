@@ -1,0 +1,275 @@
+"""Offline scenario runner: physics, planner and controller in one process, no sockets.
+
+The controller runs every ``control_period_s`` on a noisy measurement and its
+motor command is held (zero-order hold) over the physics steps in between.
+After the plan, the vehicle descends onto the ground at the landing site; at the
+first ground contact the touchdown is classified, the thrust is ramped down and
+the motors stop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from failsafe.airframe import Airframe
+from failsafe.controllers import VehicleState, make_controller
+from failsafe.planner import PEAK_VELOCITY_FACTOR, Line, Plan
+from failsafe.record import RAD_S_TO_RPM, FlightRecord
+from failsafe.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from sitl.physics import (
+    X_OMEGA,
+    X_POS,
+    X_QUAT,
+    X_VEL,
+    Environment,
+    Plant,
+    State,
+)
+from sitl.scenario import Scenario
+
+# touchdown classification (issue: SITL ground model)
+LANDED_MAX_VERTICAL_SPEED_M_S = 1.0
+LANDED_MAX_TILT_DEG = 30.0
+DIVERGED_TILT_DEG = 90.0
+DIVERGED_POSITION_ERROR_M = 10.0
+TIMEOUT_MARGIN_S = 10.0
+
+
+@dataclass(frozen=True)
+class Touchdown:
+    t_s: float
+    vertical_speed_m_s: float
+    tilt_deg: float
+    pos_ned_m: tuple[float, float, float]
+    outcome: str  # "landed" | "crashed"
+
+
+def classify_touchdown(vertical_speed_m_s: float, tilt_deg_: float) -> str:
+    ok = vertical_speed_m_s <= LANDED_MAX_VERTICAL_SPEED_M_S and tilt_deg_ <= LANDED_MAX_TILT_DEG
+    return "landed" if ok else "crashed"
+
+
+def plant_airframe(model: Airframe, sc: Scenario) -> Airframe:
+    """The airframe the physics flies: the controller's model with the scenario's mismatch."""
+    mm = sc.mismatch
+    changes = {
+        "mass_kg": model.mass_kg * mm.mass_scale,
+        "inertia_diag_kg_m2": tuple(i * s for i, s in zip(model.inertia_diag_kg_m2, mm.inertia_scale)),
+    }
+    if mm.motor_time_constant_s is not None:
+        changes["motor_time_constant_s"] = mm.motor_time_constant_s
+    return dataclasses.replace(model, **changes)
+
+
+class Sensor:
+    """Truth plus white noise per channel (variances from the scenario)."""
+
+    def __init__(self, sc: Scenario):
+        n = sc.noise
+        self.sd = (
+            math.sqrt(n.pos_variance_m2),
+            math.sqrt(n.vel_variance_m2_s2),
+            math.sqrt(n.att_variance_rad2),
+            math.sqrt(n.omega_variance_rad2_s2),
+        )
+        self.rng = np.random.default_rng(sc.seed)
+
+    def measure(self, x: np.ndarray) -> VehicleState:
+        sp, sv, sa, sw = self.sd
+        r = self.rng.standard_normal(12)
+        pos = tuple(float(x[X_POS + i] + sp * r[i]) for i in range(3))
+        vel = tuple(float(x[X_VEL + i] + sv * r[3 + i]) for i in range(3))
+        q = tuple(float(v) for v in x[X_QUAT : X_QUAT + 4])
+        if sa > 0.0:
+            q = quat_multiply(q, quat_from_rotvec((sa * r[6], sa * r[7], sa * r[8])))
+        omega = tuple(float(x[X_OMEGA + i] + sw * r[9 + i]) for i in range(3))
+        return VehicleState(pos, vel, q, omega)
+
+
+def landing_descent(site_ned_m, airframe: Airframe, sc: Scenario) -> Line:
+    """From the end of the plan down to ``overshoot_m`` below first gear contact."""
+    td = sc.touchdown
+    contact_z = td.ground_down_m - airframe.landing_gear_height_m
+    target = (site_ned_m[0], site_ned_m[1], contact_z + td.overshoot_m)
+    depth = target[2] - site_ned_m[2]
+    if depth <= 0.0:
+        raise ValueError(
+            f"touchdown.ground_down_m = {td.ground_down_m} puts the ground above the plan's end "
+            f"(z = {site_ned_m[2]:.3f} m NED); allowed: below it"
+        )
+    duration = PEAK_VELOCITY_FACTOR * depth / td.descent_speed_m_s
+    return Line(tuple(site_ned_m), target, duration)
+
+
+def gear_contact(x: np.ndarray, airframe: Airframe, ground_down_m: float) -> bool:
+    """True once any landing-gear point (or the CoM) reaches the ground plane."""
+    r = quat_to_rotmat(x[X_QUAT : X_QUAT + 4])
+    z = x[X_POS + 2]
+    if z >= ground_down_m:
+        return True
+    h = airframe.landing_gear_height_m
+    for m in airframe.motors:
+        bx, by, _ = m.pos_frd_m
+        if z + r[6] * bx + r[7] * by + r[8] * h >= ground_down_m:
+            return True
+    return False
+
+
+def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
+    """Fly ``sc`` offline; return the report dict and the flight record."""
+    wall0 = time.perf_counter()
+    model = sc.load_airframe()
+    plant_af = plant_airframe(model, sc)
+    gains = sc.load_gains()
+    dt_c = sc.control_period_s
+    n_sub = int(round(dt_c / sc.physics_dt_s))
+    controller = make_controller(sc.controller, model, sc.failed_motor, gains, dt_c)
+    birotor = model.birotor(sc.failed_motor)
+    plan = sc.build_plan()
+    site = plan.end_ned_m
+    descent = landing_descent(site, plant_af, sc)
+    full = Plan(plan.segments + [descent])
+
+    st = sc.start
+    q0 = quat_from_euler(*(math.radians(a) for a in st.euler_deg))
+    w_hover = model.hover_motor_speed_birotor_rad_s
+    motors0 = [0.0] * 4
+    if st.reaction_delay_s > 0.0:
+        # healthy hover before the failure: three motors at the quad hover command
+        wq = model.hover_motor_speed_quad_rad_s
+        motors0 = [wq] * 4
+        motors0[sc.failed_motor - 1] = 0.0
+    else:
+        motors0[birotor.plus_motor - 1] = w_hover
+        motors0[birotor.minus_motor - 1] = w_hover
+    state0 = State(
+        np.array(st.pos_ned_m, float),
+        np.array(st.vel_ned_m_s, float),
+        np.array(q0, float),
+        np.array(st.omega_frd_rad_s, float),
+        np.array(motors0, float),
+    )
+    env = Environment(ground=True, ground_down_m=sc.touchdown.ground_down_m)
+    plant = Plant(plant_af, state0, gyroscopics=sc.gyroscopics, env=env, dt_s=sc.physics_dt_s)
+    sensor = Sensor(sc)
+    record = FlightRecord(running_motors=(birotor.plus_motor, birotor.minus_motor))
+
+    t_end = full.duration_s + TIMEOUT_MARGIN_S
+    n_steps = int(math.ceil(t_end / dt_c))
+    delay_steps = int(round(st.reaction_delay_s / dt_c))
+    touchdown: Touchdown | None = None
+    outcome = "timeout"
+    saturated_steps = 0
+    max_sink_m = 0.0
+    cmd = tuple(motors0)
+    ramp_from: tuple | None = None
+    settle_until = math.inf
+    x = plant.x
+
+    for k in range(n_steps):
+        t = k * dt_c
+        if touchdown is None:
+            if gear_contact(x, plant_af, sc.touchdown.ground_down_m):
+                vz = float(x[X_VEL + 2])
+                tilt = tilt_deg(x[X_QUAT : X_QUAT + 4])
+                touchdown = Touchdown(t, vz, tilt, tuple(float(v) for v in x[X_POS : X_POS + 3]), classify_touchdown(vz, tilt))
+                outcome = touchdown.outcome
+                settle_until = t + sc.touchdown.thrust_ramp_s + sc.touchdown.settle_s
+        if t >= settle_until:
+            break
+
+        if touchdown is None:
+            setpoint = full.update(t - st.reaction_delay_s)
+            meas = sensor.measure(x)
+            if k < delay_steps:
+                cmd = tuple(motors0)
+                out = None
+            else:
+                out = controller.update(t, meas, setpoint)
+                cmd = out.motor_speed_cmd_rad_s
+                saturated_steps += out.saturated
+            pos = tuple(float(v) for v in x[X_POS : X_POS + 3])
+            err = math.dist(pos, setpoint.pos_ned_m)
+            tilt = tilt_deg(x[X_QUAT : X_QUAT + 4])
+            record.append(
+                t,
+                pos,
+                setpoint.pos_ned_m,
+                out.attitude_error_rad if out else 0.0,
+                out.uncontrolled_angle_rad if out else 0.0,
+                float(x[X_OMEGA + 2]),
+                cmd,
+                out.saturated if out else False,
+            )
+            max_sink_m = max(max_sink_m, pos[2] - setpoint.pos_ned_m[2])
+            if err > DIVERGED_POSITION_ERROR_M or tilt > DIVERGED_TILT_DEG:
+                outcome = "diverged"
+                break
+        else:
+            # thrust ramp-down after contact, then motors off
+            if ramp_from is None:
+                ramp_from = cmd
+            ramp = sc.touchdown.thrust_ramp_s
+            frac = 0.0 if ramp <= 0.0 else max(0.0, 1.0 - (t - touchdown.t_s) / ramp)
+            cmd = tuple(w * math.sqrt(frac) for w in ramp_from)
+        plant.advance(cmd, n_sub)
+
+    report = build_report(sc, record, plan, site, touchdown, outcome, saturated_steps, plant.time_s, time.perf_counter() - wall0)
+    report["max_altitude_loss_m"] = max_sink_m
+    return report, record
+
+
+def build_report(
+    sc, record: FlightRecord, plan: Plan, site, touchdown, outcome, saturated_steps, sim_time_s, wall_time_s
+) -> dict:
+    """The scenario report.  Tracking figures cover the plan (the paper's run, up to the
+    end of its last segment); the descent onto the ground has its own keys."""
+    a = record.arrays()
+    t = a["t_s"]
+    err = np.linalg.norm(a["ref_pos_ned_m"] - a["pos_ned_m"], axis=1)
+    plan_end = plan.duration_s + sc.start.reaction_delay_s
+    tracked = t <= plan_end
+    after = tracked & (t >= 1.0)
+    running = [m - 1 for m in record.running_motors]
+    rpm = a["motor_cmd_rad_s"][after][:, running] * RAD_S_TO_RPM
+    yaw = a["yaw_rate_rad_s"]
+    steady_win = (t >= plan_end - 5.0) & tracked
+    steady = float(np.mean(yaw[steady_win])) if steady_win.any() else float("nan")
+    settle = float("nan")
+    if math.isfinite(steady) and outcome != "diverged":
+        outside = np.nonzero((np.abs(yaw - steady) > 0.02 * abs(steady)) & tracked)[0]
+        settle = float(t[outside[-1] + 1]) if len(outside) else 0.0
+
+    def mx(v):
+        return float(np.max(v)) if len(v) else float("nan")
+
+    return {
+        "scenario": sc.name,
+        "controller": sc.controller,
+        "gyroscopics": sc.gyroscopics,
+        "mode": "offline",
+        "outcome": outcome,
+        "max_position_error_m": mx(err[tracked]),
+        "rms_position_error_m": float(np.sqrt(np.mean(err[tracked] ** 2))) if tracked.any() else float("nan"),
+        "max_position_error_after_1s_m": mx(err[after]),
+        "max_abs_attitude_error_after_1s_deg": mx(np.degrees(np.abs(a["attitude_error_rad"][after]))),
+        "max_abs_uncontrolled_angle_deg": mx(np.degrees(np.abs(a["uncontrolled_angle_rad"][tracked]))),
+        "steady_yaw_rate_rad_s": steady,
+        "yaw_rate_settling_s": settle,
+        "motor_speed_rpm_min": float(np.min(rpm)) if rpm.size else float("nan"),
+        "motor_speed_rpm_max": float(np.max(rpm)) if rpm.size else float("nan"),
+        "saturated_steps": int(saturated_steps),
+        "max_position_error_descent_m": mx(err[~tracked]),
+        "touchdown_speed_m_s": touchdown.vertical_speed_m_s if touchdown else float("nan"),
+        "touchdown_tilt_deg": touchdown.tilt_deg if touchdown else float("nan"),
+        "touchdown_position_error_m": math.dist(touchdown.pos_ned_m[:2], site[:2]) if touchdown else float("nan"),
+        "sim_time_s": float(sim_time_s),
+        "wall_time_s": float(wall_time_s),
+        "seed": sc.seed,
+        "failed_motor": sc.failed_motor,
+    }

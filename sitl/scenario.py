@@ -1,0 +1,154 @@
+"""Scenario files: what to fly, from which start, under which failure and noise.
+
+A scenario is a TOML file loaded strictly into :class:`Scenario`.  Paths inside it
+(the airframe, the controller gains directory) are relative to the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from failsafe.airframe import Airframe, load_airframe
+from failsafe.config import ConfigError, from_dict, read_toml, spec
+from failsafe.controllers import REGISTRY, load_gains
+from failsafe.planner import Arc, Hold, Line, Plan
+from sitl.physics import GYROSCOPICS
+
+
+@dataclass(frozen=True)
+class StartSpec:
+    """Initial state; in the air with the birotor already engaged, as the paper's cases."""
+
+    pos_ned_m: tuple[float, ...] = spec(length=3, ge=-1e4, le=1e4, unit="m")
+    vel_ned_m_s: tuple[float, ...] = spec(length=3, ge=-100.0, le=100.0, unit="m/s", default=(0.0, 0.0, 0.0))
+    euler_deg: tuple[float, ...] = spec(length=3, ge=-180.0, le=180.0, unit="deg", default=(0.0, 0.0, 0.0))
+    omega_frd_rad_s: tuple[float, ...] = spec(length=3, ge=-100.0, le=100.0, unit="rad/s", default=(0.0, 0.0, 0.0))
+    # Failure transient: before the birotor engages, the failed motor is dead and the
+    # other three hold their quad hover command for this long (0 = engaged at t = 0).
+    reaction_delay_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.0)
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    """One plan segment: ``line`` to ``to_ned_m``, ``semicircle`` to ``to_ned_m`` bulging
+    towards ``via_direction_ned``, or ``hold`` where the previous one ended."""
+
+    kind: str = spec(choices=("line", "semicircle", "hold"))
+    duration_s: float = spec(gt=0.0, le=3600.0, unit="s")
+    to_ned_m: tuple[float, ...] | None = spec(length=3, ge=-1e4, le=1e4, unit="m", default=None)
+    via_direction_ned: tuple[float, ...] | None = spec(length=3, ge=-1.0, le=1.0, default=None)
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """White measurement noise, given as variances per channel (the paper's case B)."""
+
+    pos_variance_m2: float = spec(ge=0.0, le=100.0, unit="m^2", default=0.0)
+    vel_variance_m2_s2: float = spec(ge=0.0, le=100.0, unit="m^2/s^2", default=0.0)
+    att_variance_rad2: float = spec(ge=0.0, le=1.0, unit="rad^2", default=0.0)
+    omega_variance_rad2_s2: float = spec(ge=0.0, le=10.0, unit="rad^2/s^2", default=0.0)
+
+
+@dataclass(frozen=True)
+class TouchdownSpec:
+    """After the plan: descend onto the ground at the landing site, then cut the motors."""
+
+    ground_down_m: float = spec(ge=-1e4, le=1e4, unit="m")
+    descent_speed_m_s: float = spec(gt=0.0, le=3.0, unit="m/s", default=0.3)
+    overshoot_m: float = spec(ge=0.0, le=1.0, unit="m", default=0.1)
+    thrust_ramp_s: float = spec(ge=0.0, le=5.0, unit="s", default=0.5)
+    settle_s: float = spec(ge=0.0, le=30.0, unit="s", default=1.0)
+
+
+@dataclass(frozen=True)
+class MismatchSpec:
+    """Plant parameters relative to the controller's model (model-mismatch studies)."""
+
+    mass_scale: float = spec(gt=0.1, le=10.0, default=1.0)
+    inertia_scale: tuple[float, ...] = spec(length=3, gt=0.1, le=10.0, default=(1.0, 1.0, 1.0))
+    motor_time_constant_s: float | None = spec(ge=0.0, le=1.0, unit="s", default=None)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = spec()
+    description: str = spec()
+    airframe: str = spec()
+    controller: str = spec(choices=tuple(sorted(REGISTRY)))
+    controllers_dir: str = spec()
+    gyroscopics: str = spec(choices=GYROSCOPICS)
+    failed_motor: int = spec(ge=1, le=4)
+    control_period_s: float = spec(gt=0.0, le=0.1, unit="s")
+    physics_dt_s: float = spec(gt=0.0, le=0.01, unit="s")
+    seed: int = spec(ge=0, le=2**32 - 1)
+    start: StartSpec = spec()
+    plan: tuple[SegmentSpec, ...] = spec(min_length=1)
+    touchdown: TouchdownSpec = spec()
+    noise: NoiseSpec = spec(default=NoiseSpec())
+    mismatch: MismatchSpec = spec(default=MismatchSpec())
+    max_acceleration_m_s2: float = spec(gt=0.0, le=50.0, unit="m/s^2", default=3.0)
+    # where the file lives; paths above are relative to it
+    base_dir: str = spec(default=".")
+
+    def _validate(self, source: str, prefix: str) -> None:
+        for i, seg in enumerate(self.plan):
+            if seg.kind in ("line", "semicircle") and seg.to_ned_m is None:
+                raise ConfigError(source, f"plan[{i}].to_ned_m", None, "a 3-vector in m", f"is missing for a {seg.kind}")
+            if seg.kind == "semicircle" and seg.via_direction_ned is None:
+                raise ConfigError(source, f"plan[{i}].via_direction_ned", None, "a 3-vector", "is missing for a semicircle")
+            if seg.kind == "hold" and seg.to_ned_m is not None:
+                raise ConfigError(source, f"plan[{i}].to_ned_m", seg.to_ned_m, "no value (a hold stays put)", "is not allowed")
+
+    def path(self, rel: str) -> Path:
+        return (Path(self.base_dir) / rel).resolve()
+
+    def load_airframe(self) -> Airframe:
+        return load_airframe(self.path(self.airframe))
+
+    def load_gains(self, controller: str | None = None):
+        name = controller or self.controller
+        return load_gains(name, self.path(self.controllers_dir) / f"{name}.toml")
+
+    def build_plan(self) -> Plan:
+        segments = []
+        here = tuple(self.start.pos_ned_m)
+        for seg in self.plan:
+            if seg.kind == "line":
+                s = Line(here, seg.to_ned_m, seg.duration_s)
+            elif seg.kind == "semicircle":
+                s = Arc.semicircle(here, seg.to_ned_m, seg.via_direction_ned, seg.duration_s)
+            else:
+                s = Hold(here, seg.duration_s)
+            segments.append(s)
+            here = s.end_ned_m
+        return Plan(segments, max_acceleration_m_s2=self.max_acceleration_m_s2)
+
+    def with_overrides(self, **changes) -> Scenario:
+        """A copy with command-line overrides (controller, gyroscopics, seed...) applied."""
+        clean = {k: v for k, v in changes.items() if v is not None}
+        if "controller" in clean and clean["controller"] not in REGISTRY:
+            raise ConfigError("--controller", "controller", clean["controller"], ", ".join(sorted(REGISTRY)), "is not known")
+        if "gyroscopics" in clean and clean["gyroscopics"] not in GYROSCOPICS:
+            raise ConfigError("--gyroscopics", "gyroscopics", clean["gyroscopics"], ", ".join(GYROSCOPICS), "is not allowed")
+        return dataclasses.replace(self, **clean)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    path = Path(path)
+    data = read_toml(path)
+    if "base_dir" in data:
+        raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")
+    data["base_dir"] = str(path.resolve().parent)
+    sc = from_dict(Scenario, data, str(path))
+    if not math.isclose(sc.control_period_s / sc.physics_dt_s, round(sc.control_period_s / sc.physics_dt_s), abs_tol=1e-9):
+        raise ConfigError(
+            str(path),
+            "control_period_s",
+            sc.control_period_s,
+            f"a whole multiple of physics_dt_s = {sc.physics_dt_s}",
+            "is not a multiple of the physics step",
+        )
+    return sc
