@@ -1,0 +1,64 @@
+"""Controller cost: microseconds per ``update`` call (median and p99).
+
+Each registered controller flies the paper's case A offline under the gyroscopics it is
+meant for; every call is timed with ``perf_counter_ns`` on the states the flight produced.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from failsafe.controllers import REGISTRY, VehicleState, make_controller
+from sitl.physics import Plant, State
+from sitl.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+GYRO = {"paper_pid": "paper"}
+TARGET_US = {"paper_pid": 100.0}
+
+
+def time_controller(name: str, repeats: int = 3) -> np.ndarray:
+    sc = load_scenario(ROOT / "config" / "scenarios" / "case_a.toml").with_overrides(
+        controller=name, gyroscopics=GYRO.get(name, "physical")
+    )
+    af = sc.load_airframe()
+    plan = sc.build_plan()
+    b = af.birotor(sc.failed_motor)
+    w = af.hover_motor_speed_birotor_rad_s
+    motors = [0.0] * 4
+    motors[b.plus_motor - 1] = motors[b.minus_motor - 1] = w
+    samples = []
+    for _ in range(repeats):
+        ctrl = make_controller(name, af, sc.failed_motor, sc.load_gains(name), sc.control_period_s)
+        pl = Plant(
+            af,
+            State.at_rest(pos_ned_m=sc.start.pos_ned_m, omega_frd_rad_s=sc.start.omega_frd_rad_s, motor_speed_rad_s=motors),
+            gyroscopics=sc.gyroscopics,
+        )
+        for k in range(int(plan.duration_s / sc.control_period_s)):
+            t = k * sc.control_period_s
+            x = pl.x
+            st = VehicleState(tuple(x[0:3].tolist()), tuple(x[3:6].tolist()), tuple(x[6:10].tolist()), tuple(x[10:13].tolist()))
+            sp = plan.update(t)
+            t0 = time.perf_counter_ns()
+            out = ctrl.update(t, st, sp)
+            samples.append(time.perf_counter_ns() - t0)
+            pl.advance(out.motor_speed_cmd_rad_s, 10)
+    return np.array(samples) / 1000.0
+
+
+def main() -> None:
+    print("controller benchmark: us per update() over case A, 3 flights each")
+    for name in sorted(REGISTRY):
+        us = time_controller(name)
+        med, p99 = np.median(us), np.percentile(us, 99)
+        target = TARGET_US.get(name)
+        verdict = "" if target is None else f"  target median <= {target:g} us: {'met' if med <= target else 'NOT met'}"
+        print(f"  {name:<18} median {med:7.1f} us   p99 {p99:7.1f} us   n={len(us)}{verdict}")
+
+
+if __name__ == "__main__":
+    main()
