@@ -1,0 +1,31 @@
+# Two commands set everything up on a fresh machine:
+#   make demo   - run the main job (see README)
+#   make test   - run the whole test suite
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/sitl scenario config/scenarios/case_a.toml --offline --gyroscopics paper --controller paper_pid \
+		--report out/demo/case_a.json --plots out/demo
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[bench]'
+	$(BIN)/python bench/physics.py
+	$(BIN)/python bench/controller.py
+
+clean:
+	rm -rf $(VENV) out
