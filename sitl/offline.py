@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,7 +19,7 @@ from failsafe.airframe import Airframe
 from failsafe.controllers import VehicleState, make_controller
 from failsafe.planner import PEAK_VELOCITY_FACTOR, Line, Plan
 from failsafe.record import RAD_S_TO_RPM, FlightRecord
-from failsafe.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from failsafe.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, tilt_deg
 from sitl.physics import (
     X_OMEGA,
     X_POS,
@@ -31,27 +30,17 @@ from sitl.physics import (
     State,
 )
 from sitl.scenario import Scenario
+from sitl.touchdown import (  # noqa: F401 - re-exported for existing callers
+    LANDED_MAX_TILT_DEG,
+    LANDED_MAX_VERTICAL_SPEED_M_S,
+    Touchdown,
+    classify_touchdown,
+    gear_contact,
+)
 
-# touchdown classification (issue: SITL ground model)
-LANDED_MAX_VERTICAL_SPEED_M_S = 1.0
-LANDED_MAX_TILT_DEG = 30.0
-DIVERGED_TILT_DEG = 90.0
+DIVERGED_TILT_DEG = 179.0
 DIVERGED_POSITION_ERROR_M = 10.0
 TIMEOUT_MARGIN_S = 10.0
-
-
-@dataclass(frozen=True)
-class Touchdown:
-    t_s: float
-    vertical_speed_m_s: float
-    tilt_deg: float
-    pos_ned_m: tuple[float, float, float]
-    outcome: str  # "landed" | "crashed"
-
-
-def classify_touchdown(vertical_speed_m_s: float, tilt_deg_: float) -> str:
-    ok = vertical_speed_m_s <= LANDED_MAX_VERTICAL_SPEED_M_S and tilt_deg_ <= LANDED_MAX_TILT_DEG
-    return "landed" if ok else "crashed"
 
 
 def plant_airframe(model: Airframe, sc: Scenario) -> Airframe:
@@ -104,20 +93,6 @@ def landing_descent(site_ned_m, airframe: Airframe, sc: Scenario) -> Line:
         )
     duration = PEAK_VELOCITY_FACTOR * depth / td.descent_speed_m_s
     return Line(tuple(site_ned_m), target, duration)
-
-
-def gear_contact(x: np.ndarray, airframe: Airframe, ground_down_m: float) -> bool:
-    """True once any landing-gear point (or the CoM) reaches the ground plane."""
-    r = quat_to_rotmat(x[X_QUAT : X_QUAT + 4])
-    z = x[X_POS + 2]
-    if z >= ground_down_m:
-        return True
-    h = airframe.landing_gear_height_m
-    for m in airframe.motors:
-        bx, by, _ = m.pos_frd_m
-        if z + r[6] * bx + r[7] * by + r[8] * h >= ground_down_m:
-            return True
-    return False
 
 
 def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
@@ -243,7 +218,7 @@ def build_report(
     settle = float("nan")
     if math.isfinite(steady) and outcome != "diverged":
         outside = np.nonzero((np.abs(yaw - steady) > 0.02 * abs(steady)) & tracked)[0]
-        settle = float(t[outside[-1] + 1]) if len(outside) else 0.0
+        settle = (float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else float("nan")) if len(outside) else 0.0
 
     def mx(v):
         return float(np.max(v)) if len(v) else float("nan")

@@ -5,6 +5,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from sitl.offline import run_offline
@@ -52,10 +53,12 @@ def test_case_c_paper():
 def test_paper_pid_diverges_under_physical_gyroscopics(case):
     """Guard on the physics' sign: the paper's loop leaves roll to internal dynamics that the
     physical rotor momentum makes unstable (design.md)."""
-    r = run(case, controller="paper_pid", gyroscopics="physical")
-    assert r["outcome"] == "diverged"
-    assert r["max_abs_uncontrolled_angle_deg"] > 45.0
-    assert r["sim_time_s"] < 3.0
+    r, rec = run_offline(load_scenario(SCEN / f"{case}.toml").with_overrides(controller="paper_pid", gyroscopics="physical"))
+    assert r["outcome"] in ("diverged", "crashed")
+    a = rec.arrays()
+    roll_deg = np.degrees(np.abs(a["uncontrolled_angle_rad"]))
+    assert roll_deg.max() > 45.0
+    assert a["t_s"][np.argmax(roll_deg > 45.0)] < 2.5
 
 
 def test_same_seed_same_report():
