@@ -8,11 +8,13 @@ from failsafe.airframe import Airframe
 from failsafe.config import load
 from failsafe.controllers.base import ControlOutput, NonFiniteInput, VehicleState
 from failsafe.controllers.paper_pid import PaperPid, PaperPidGains
+from failsafe.controllers.reduced_attitude import ReducedAttitude, ReducedAttitudeGains
 
 REGISTRY = {
     "paper_pid": (PaperPid, PaperPidGains),
+    "reduced_attitude": (ReducedAttitude, ReducedAttitudeGains),
 }
-DEFAULT_CONTROLLER = "paper_pid"
+DEFAULT_CONTROLLER = "reduced_attitude"
 
 __all__ = ["REGISTRY", "DEFAULT_CONTROLLER", "ControlOutput", "NonFiniteInput", "VehicleState", "make_controller", "load_gains"]
 
