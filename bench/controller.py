@@ -16,8 +16,8 @@ from sitl.physics import Plant, State
 from sitl.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-GYRO = {"paper_pid": "paper"}
-TARGET_US = {"paper_pid": 100.0}
+GYRO = {"paper_pid": "paper", "reduced_attitude": "physical"}
+TARGET_US = {"paper_pid": 100.0, "reduced_attitude": 50.0}
 
 
 def time_controller(name: str, repeats: int = 3) -> np.ndarray:

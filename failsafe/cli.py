@@ -35,12 +35,98 @@ def cmd_airframe(args) -> int:
     return 0
 
 
+def _matrix(m, indent="    ") -> str:
+    import numpy as np
+
+    return "\n".join(indent + " ".join(f"{v:10.4g}" for v in row) for row in np.atleast_2d(m))
+
+
+def _rates(ev) -> str:
+    import numpy as np
+
+    ev = sorted(np.asarray(ev), key=lambda z: (-z.real, -abs(z.imag)))
+    return ", ".join(f"{z.real:.2f}{z.imag:+.2f}j" if abs(z.imag) > 1e-9 else f"{z.real:.2f}" for z in ev)
+
+
+def cmd_design(args) -> int:
+    import dataclasses
+
+    import numpy as np
+
+    from failsafe import design as D
+    from failsafe.airframe import load_airframe
+    from failsafe.controllers import load_gains, make_controller
+
+    af = load_airframe(args.airframe)
+    gains = load_gains("reduced_attitude", args.gains)
+    ctrl = make_controller("reduced_attitude", af, args.failed_motor, gains, args.control_period)
+    b = ctrl.birotor
+    d = ctrl.design
+    eq = d.equilibrium
+    dt = args.control_period
+    kp, kd, ki = gains.kp_pos_1_s2[0], gains.kd_pos_1_s[0], gains.ki_pos_1_s3[0]
+    print(f"reduced_attitude design: airframe {af.name} ({args.airframe}), motor {args.failed_motor} failed")
+    print(
+        f"  birotor: motors {b.plus_motor} (+x_A) and {b.minus_motor}, off {b.off_motors}, arm frame at {np.degrees(b.arm_angle_rad):.0f} deg"
+    )
+    print("equilibrium (spinning hover, constant in the body frame)")
+    print(f"  thrust {eq.thrust_n:.3f} N, tilt {eq.tilt_deg:.1f} deg, spin rate {eq.spin_rate_rad_s:.3f} rad/s")
+    print(
+        f"  rotor speeds {eq.motor_speed_rad_s:.1f} rad/s = {eq.motor_speed_rad_s * RAD_S_TO_RPM:.0f} rpm each, rotor momentum {eq.rotor_momentum_n_m_s:+.4f} N m s"
+    )
+    print(
+        f"  saturation margins: thrust x{eq.thrust_margin:.3f} of hover; pitch torque +-{eq.torque_margin_n_m:.3f} N m with no rotor saturated"
+    )
+    print(f"linearised model, state ({', '.join(D.STATE_NAMES)}), input tau_y [N m]")
+    print("  A =")
+    print(_matrix(d.a))
+    print("  B^T =")
+    print(_matrix(d.b.T))
+    print(f"  open-loop eigenvalues: {_rates(np.linalg.eigvals(d.a))} 1/s")
+    print(
+        f"discrete LQR at {dt * 1e3:g} ms (zero-order hold): Q = diag({gains.q_axis:g}, {gains.q_axis:g}, {gains.q_rate:g}, {gains.q_rate:g}), R = {gains.r_torque:g}, prescribed decay {gains.decay_rate_rad_s:g} 1/s"
+    )
+    print(f"  K = {np.array2string(d.k[0], precision=4)}")
+    att = D.closed_loop_rates(d.ad, d.bd, d.k, dt)
+    full = np.linalg.eigvals(D.full_loop_matrix(af, b, eq, d.k, kp, kd, ki))
+    print(f"  closed-loop attitude eigenvalues (log z / dt): {_rates(att)} 1/s")
+    print(f"  with the position PID (kp {kp:g}, kd {kd:g}, ki {ki:g}), turning frame: {_rates(full)} 1/s")
+    print("fixed gain across the spin rates the vehicle reaches (slowest eigenvalue real part, 1/s):")
+    print(f"  {'case':<34} {'spin rad/s':>10} {'attitude':>9} {'full loop':>9}")
+
+    def row(label, eq_i, scale=1.0):
+        ad, bd = D.discretise(*D.linear_model(af, b, eq_i), dt)
+        a_rates = D.closed_loop_rates(ad, bd, d.k, dt)
+        f_rates = np.linalg.eigvals(D.full_loop_matrix(af, b, eq_i, d.k, kp, kd, ki, scale))
+        print(f"  {label:<34} {eq_i.spin_rate_rad_s:10.2f} {a_rates.real.max():9.2f} {f_rates.real.max():9.2f}")
+        return a_rates.real.max(), f_rates.real.max()
+
+    worst = []
+    for f in (0.8, 0.9, 1.0, 1.1, 1.2):
+        worst.append(row(f"thrust {f:.1f} x hover (manoeuvre)", D.equilibrium(af, b, f * eq.thrust_n)))
+    for s in (0.9, 1.1):
+        worst.append(row(f"mass {s:.1f} x model (hover)", D.equilibrium(af, b, s * eq.thrust_n), 1.0 / s))
+    for r in (2.0, 3.0, 4.0, 5.0, 6.0):
+        row("spin-up at hover thrust", dataclasses.replace(eq, spin_rate_rad_s=r * np.sign(eq.spin_rate_rad_s)))
+    stable = all(a < 0 and f < 0 for a, f in worst)
+    print(f"  {'stable over thrust 0.8-1.2 and mass +-10%':<34}: {'yes' if stable else 'NO'}")
+    return 0 if stable else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="failsafe", description="Birotor emergency-landing failsafe for quadrotors.")
     sub = ap.add_subparsers(dest="command", required=True)
     sp = sub.add_parser("airframe", help="validate an airframe file and print its derived numbers")
     sp.add_argument("file", help="airframe TOML, e.g. config/airframes/paper.toml")
     sp.set_defaults(func=cmd_airframe)
+    sp = sub.add_parser(
+        "design", help="print the reduced-attitude loop's design: equilibrium, model, gains, eigenvalues, margins"
+    )
+    sp.add_argument("--airframe", required=True, help="airframe TOML, e.g. config/airframes/paper.toml")
+    sp.add_argument("--gains", default="config/controllers/reduced_attitude.toml", help="reduced_attitude gains TOML")
+    sp.add_argument("--failed-motor", type=int, default=2, help="the failed motor (1-based); default 2")
+    sp.add_argument("--control-period", type=float, default=0.01, help="control period in s; default 0.01")
+    sp.set_defaults(func=cmd_design)
     return ap
 
 

@@ -82,6 +82,23 @@ def cmd_scenario(args) -> int:
     return 0 if report["outcome"] == "landed" else 1
 
 
+def cmd_table(args) -> int:
+    from sitl.table import build_table, replace_block
+
+    paths = sorted(Path(args.scenarios).glob("*.toml"))
+    if not paths:
+        print(f"error: no scenario files in {args.scenarios}", file=sys.stderr)
+        return 2
+    print(f"running {len(paths)} scenarios x controllers x gyroscopics offline")
+    table = build_table(paths)
+    print(table)
+    if args.readme:
+        readme = Path(args.readme)
+        readme.write_text(replace_block(readme.read_text(), table))
+        print(f"updated {readme}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sitl", description="Birotor failsafe SITL: vehicle simulation and scenario runs.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -94,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--report", help="write the JSON report here")
     sp.add_argument("--plots", help="write Fig. 3-style PNG plots into this folder")
     sp.set_defaults(func=cmd_scenario)
+    sp = sub.add_parser("table", help="run every scenario with every controller and gyroscopics convention; print (and write) the comparison table")
+    sp.add_argument("--scenarios", default="config/scenarios", help="folder of scenario files")
+    sp.add_argument("--readme", help="rewrite the table block in this file (e.g. README.md)")
+    sp.set_defaults(func=cmd_table)
     return ap
 
 
