@@ -1,4 +1,4 @@
-"""``sitl`` command line: scenario runs (and, later, the vehicle process)."""
+"""``sitl`` command line: the vehicle process (``sitl run``) and scenario runs."""
 
 from __future__ import annotations
 
@@ -11,6 +11,8 @@ from pathlib import Path
 from failsafe.config import ConfigError
 from failsafe.controllers import REGISTRY
 from sitl.physics import GYROSCOPICS
+
+DEFAULT_SITL_CONFIG = Path(__file__).resolve().parents[1] / "config" / "sitl.toml"
 
 SUMMARY_KEYS = [
     ("outcome", "", "{}"),
@@ -99,6 +101,85 @@ def cmd_table(args) -> int:
     return 0
 
 
+def _positive(name: str, lo: float, hi: float, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise ConfigError(name, name.lstrip("-"), text, f"a number > {lo:g} and <= {hi:g}", "is not a number") from None
+    if not (math.isfinite(v) and lo < v <= hi):
+        raise ConfigError(name, name.lstrip("-"), v, f"> {lo:g} and <= {hi:g}", "is out of range")
+    return v
+
+
+def cmd_run(args) -> int:
+    import logging
+
+    from failsafe.mavlink import PortInUseError, parse_host_port
+    from sitl.config import load_sitl_config, load_start, with_param
+    from sitl.server import Server
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s sitl %(levelname)s %(message)s")
+    cfg = load_sitl_config(args.config or DEFAULT_SITL_CONFIG)
+    if args.start:
+        cfg = cfg.replace(start=load_start(args.start))
+    for assignment in args.param or ():
+        cfg = with_param(cfg, assignment)
+    if args.failure_kind:
+        import dataclasses
+
+        cfg = cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, failure_kind=args.failure_kind))
+    if args.lockstep_timeout is not None:
+        import dataclasses
+
+        t = _positive("--lockstep-timeout", 0.0, 60.0, args.lockstep_timeout)
+        cfg = cfg.replace(clock=dataclasses.replace(cfg.clock, lockstep_timeout_s=t))
+    speed = 1.0
+    if args.speed is not None:
+        if args.lockstep:
+            raise ConfigError("--speed", "speed", args.speed, "real-time mode only (not with --lockstep)", "is not allowed")
+        speed = _positive("--speed", 0.0, 1000.0, args.speed)
+    duration = None if args.duration is None else _positive("--duration", 0.0, 1e7, args.duration)
+    seed = None
+    if args.seed is not None:
+        if not 0 <= args.seed <= 2**32 - 1:
+            raise ConfigError("--seed", "seed", args.seed, ">= 0 and <= 4294967295", "is out of range")
+        seed = args.seed
+    binds, remotes = {}, {}
+    for link in ("onboard", "gcs"):
+        b = getattr(args, f"{link}_bind")
+        r = getattr(args, f"{link}_remote")
+        if b:
+            binds[link] = parse_host_port(b, f"--{link}-bind", allow_zero=True)
+        if r:
+            remotes[link] = parse_host_port(r, f"--{link}-remote")
+    try:
+        server = Server(
+            cfg,
+            lockstep=args.lockstep,
+            speed=speed,
+            seed=seed,
+            duration_s=duration,
+            binds=binds,
+            remotes=remotes,
+            record_truth=bool(args.truth_log),
+        )
+    except PortInUseError as exc:
+        print(f"error: {exc.strerror}", file=sys.stderr)
+        return 2
+    try:
+        server.run()
+    finally:
+        if args.report:
+            write_report(server.report(), args.report)
+        if args.truth_log:
+            import numpy as np
+
+            Path(args.truth_log).parent.mkdir(parents=True, exist_ok=True)
+            np.save(args.truth_log, server.vehicle.truth_array())
+        server.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sitl", description="Birotor failsafe SITL: vehicle simulation and scenario runs.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -111,10 +192,30 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--report", help="write the JSON report here")
     sp.add_argument("--plots", help="write Fig. 3-style PNG plots into this folder")
     sp.set_defaults(func=cmd_scenario)
-    sp = sub.add_parser("table", help="run every scenario with every controller and gyroscopics convention; print (and write) the comparison table")
+    sp = sub.add_parser(
+        "table",
+        help="run every scenario with every controller and gyroscopics convention; print (and write) the comparison table",
+    )
     sp.add_argument("--scenarios", default="config/scenarios", help="folder of scenario files")
     sp.add_argument("--readme", help="rewrite the table block in this file (e.g. README.md)")
     sp.set_defaults(func=cmd_table)
+
+    rp = sub.add_parser("run", help="the vehicle process: MAVLink 2 over UDP (PX4 SITL ports), real time or lockstep")
+    rp.add_argument("--config", help="SITL config TOML (default: the repository's config/sitl.toml)")
+    rp.add_argument("--lockstep", action="store_true", help="lockstep clock: deterministic, as fast as the participants allow")
+    rp.add_argument("--speed", help="real-time mode: sim seconds per wall second (default 1)")
+    rp.add_argument("--seed", type=int, help="override the noise/gust seed")
+    rp.add_argument("--start", help="start-state TOML (a ground or in_air start), overrides the config's [start]")
+    rp.add_argument("--duration", help="stop after this many seconds of sim time")
+    rp.add_argument("--report", help="write a JSON report here on exit")
+    rp.add_argument("--truth-log", help="write the true state at every sample here on exit (.npy, N x 18)")
+    rp.add_argument("--param", action="append", metavar="NAME=VALUE", help="initial parameter value (repeatable)")
+    rp.add_argument("--failure-kind", choices=("motor_off", "propeller_loss"), help="what an injected motor failure does")
+    rp.add_argument("--lockstep-timeout", help="wall seconds a lockstep tick waits for the companion's ack")
+    for link in ("onboard", "gcs"):
+        rp.add_argument(f"--{link}-bind", metavar="HOST:PORT", help=f"{link} link: local address to bind (port 0: any free)")
+        rp.add_argument(f"--{link}-remote", metavar="HOST:PORT", help=f"{link} link: where telemetry goes")
+    rp.set_defaults(func=cmd_run)
     return ap
 
 

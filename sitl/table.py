@@ -42,7 +42,9 @@ def build_table(scenario_paths: list[Path], progress=print) -> str:
             cells.append(_cell(r))
         lines.append(f"| `{base.name}` | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("Offline runs, paper airframe, 10 ms control period. Each cell: outcome, max position error over the plan, touchdown speed.")
+    lines.append(
+        "Offline runs, paper airframe, 10 ms control period. Each cell: outcome, max position error over the plan, touchdown speed."
+    )
     return "\n".join(lines)
 
 
