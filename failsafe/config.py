@@ -107,6 +107,10 @@ def _convert(value: Any, tp: Any, meta: dict, source: str, name: str) -> Any:
             return None
         (inner,) = [a for a in args if a is not type(None)]
         return _convert(value, inner, meta, source, name)
+    if tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(source, name, value, "a table", "is not a table")
+        return dict(value)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(source, name, value, f"a table of {tp.__name__}", "is not a table")

@@ -1,0 +1,123 @@
+"""Motor-failure detection from ESC and status telemetry (pure).
+
+Evidence, each with a configurable persistence (consecutive samples) so that a
+single bad sample does not trigger it:
+
+* ESC_INFO: a ``failure_flags`` bit set, or the motor's ``info`` online bit cleared;
+* ESC_STATUS rpm against the commanded output (ACTUATOR_OUTPUT_STATUS): far too
+  low (a dead motor without a flag) or too high (a propeller lost: the motor spins
+  up unloaded);
+* the vehicle's STATUSTEXT naming a failed motor.
+
+A detection carries the motor, the kind, the source and its evidence.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+from failsafe.record import RAD_S_TO_RPM
+from failsafe.settings import DetectionSettings
+from failsafe.telemetry import ActuatorOutputs, EscInfo, EscStatus
+
+STATUSTEXT_RE = re.compile(r"\b(?:motor|esc)\s*#?\s*(\d)\b.*?\b(fail\w*|off|offline|lost|dead)\b", re.IGNORECASE)
+STATUSTEXT_CLEARED_RE = re.compile(r"\b(clear\w*|ok|restored|recovered|denied)\b", re.IGNORECASE)
+
+
+@dataclass(frozen=True)
+class Detection:
+    motor: int  # 1-based
+    kind: str  # "motor_off" | "propeller_loss" | "unknown"
+    source: str  # "esc_failure_flags" | "esc_offline" | "rpm_low" | "rpm_high" | "statustext"
+    time_s: float
+    evidence: dict = field(default_factory=dict)
+
+
+class FailureDetector:
+    def __init__(self, settings: DetectionSettings, motor_speed_max_rad_s: float, n_motors: int = 4):
+        self.s = settings
+        self.rpm_full = motor_speed_max_rad_s * RAD_S_TO_RPM
+        self.n = n_motors
+        self.reset()
+
+    def reset(self) -> None:
+        self._flag_count = [0] * self.n
+        self._low_count = [0] * self.n
+        self._high_count = [0] * self.n
+        self._outputs: ActuatorOutputs | None = None
+        self.reported: set[int] = set()
+
+    def forget(self, motor: int) -> None:
+        """Let ``motor`` be reported again (its detection was not acted on)."""
+        self.reported.discard(motor)
+
+    def _report(self, motor_index: int, kind: str, source: str, time_s: float, **evidence) -> Detection | None:
+        motor = motor_index + 1
+        if motor in self.reported:
+            return None
+        self.reported.add(motor)
+        return Detection(motor, kind, source, time_s, evidence)
+
+    def on_esc_info(self, m: EscInfo) -> list[Detection]:
+        out = []
+        for j, flags in enumerate(m.failure_flags):
+            i = m.first_index + j
+            if i >= self.n:
+                break
+            online = bool(m.online_mask >> j & 1)
+            if flags or not online:
+                self._flag_count[i] += 1
+            else:
+                self._flag_count[i] = 0
+            if self._flag_count[i] >= self.s.flag_persistence:
+                source = "esc_failure_flags" if flags else "esc_offline"
+                d = self._report(
+                    i, "motor_off", source, m.time_s, failure_flags=flags, online=online, samples=self._flag_count[i]
+                )
+                if d:
+                    out.append(d)
+        return out
+
+    def on_outputs(self, m: ActuatorOutputs) -> None:
+        self._outputs = m
+
+    def on_esc_status(self, m: EscStatus) -> list[Detection]:
+        out = []
+        cmd = self._outputs
+        if cmd is None:
+            return out
+        for j, rpm in enumerate(m.rpm):
+            i = m.first_index + j
+            if i >= self.n or i >= len(cmd.fractions):
+                break
+            frac = cmd.fractions[i]
+            if frac < self.s.rpm_min_command:
+                self._low_count[i] = self._high_count[i] = 0
+                continue
+            expected = frac * self.rpm_full
+            ratio = rpm / expected
+            self._low_count[i] = self._low_count[i] + 1 if ratio < self.s.rpm_low_fraction else 0
+            self._high_count[i] = self._high_count[i] + 1 if ratio > self.s.rpm_high_fraction else 0
+            ev = {"rpm": rpm, "expected_rpm": round(expected, 1), "command": round(frac, 4)}
+            if self._low_count[i] >= self.s.rpm_persistence:
+                d = self._report(i, "motor_off", "rpm_low", m.time_s, samples=self._low_count[i], **ev)
+                if d:
+                    out.append(d)
+            elif self._high_count[i] >= self.s.rpm_persistence:
+                d = self._report(i, "propeller_loss", "rpm_high", m.time_s, samples=self._high_count[i], **ev)
+                if d:
+                    out.append(d)
+        return out
+
+    def on_statustext(self, text: str, time_s: float) -> list[Detection]:
+        if not self.s.statustext:
+            return []
+        match = STATUSTEXT_RE.search(text)
+        if not match or STATUSTEXT_CLEARED_RE.search(text):
+            return []
+        motor = int(match.group(1))
+        if not 1 <= motor <= self.n:
+            return []
+        d = self._report(motor - 1, "unknown", "statustext", time_s, text=text)
+        return [d] if d else []

@@ -1,0 +1,360 @@
+"""The failsafe's state machine (pure: no sockets, no clock of its own).
+
+    MONITORING -> ENGAGING -> LANDING -> TOUCHDOWN -> DONE
+                      \\-> ABORTED (vehicle refused OFFBOARD, left it, or disarmed)
+
+* MONITORING: detections are acted on only while the vehicle is armed and flying.
+* ENGAGING: at once, an override with the failed motor and its opposite at 0 and the
+  request for OFFBOARD; the vehicle's HEARTBEAT confirms the mode.  The first
+  override holds the current position; the landing plan is made from the next sample
+  (it costs about a millisecond, so it is kept off the reaction path).
+* LANDING: every sample gives a controller step along the plan, streamed as an
+  override stamped with the sample time it answers.
+* TOUCHDOWN: at ground contact the thrust ramps down, then the vehicle is disarmed.
+* DONE: control released; a new flight (armed again) returns to MONITORING.
+
+Edges: a second failure on the running pair is outside the method: it is logged and
+the best-effort descent goes on.  Stale telemetry gives a safe descent thrust
+computed from the airframe, never a frozen last command.
+
+Every entry point takes the wall time ``now_s`` (monotonic, for timeouts only) and
+returns a list of actions for the I/O layer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+from failsafe.airframe import Airframe
+from failsafe.controllers import make_controller
+from failsafe.detector import Detection
+from failsafe.landing import LandingPlan, plan_landing
+from failsafe.planner import PlanError
+from failsafe.planner import Sample as Setpoint
+from failsafe.settings import FailsafeSettings
+from failsafe.telemetry import Sample
+
+PX4_MAIN_MODE_OFFBOARD = 6
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+
+
+class Phase(Enum):
+    MONITORING = "MONITORING"
+    ENGAGING = "ENGAGING"
+    LANDING = "LANDING"
+    TOUCHDOWN = "TOUCHDOWN"
+    DONE = "DONE"
+    ABORTED = "ABORTED"
+
+
+@dataclass(frozen=True)
+class Override:
+    time_usec: int  # the sample this answers
+    controls: tuple[float, float, float, float]  # motor i+1 as a fraction of w_max
+
+
+@dataclass(frozen=True)
+class SetMode:
+    main_mode: int
+
+
+@dataclass(frozen=True)
+class Disarm:
+    pass
+
+
+@dataclass(frozen=True)
+class Release:
+    """Stop streaming overrides: control goes back to the autopilot."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class Event:
+    name: str
+    fields: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Internals:
+    """Controller internals of one step, for the flight log."""
+
+    time_s: float
+    plan_time_s: float
+    ref_pos_ned_m: tuple
+    pos_ned_m: tuple
+    vel_ned_m_s: tuple
+    attitude_error_rad: float
+    uncontrolled_angle_rad: float
+    yaw_rate_rad_s: float
+    motor_cmd_rad_s: tuple
+    thrust_cmd_n: float
+    saturated: bool
+    phase: Phase
+
+
+@dataclass
+class VehicleStatus:
+    armed: bool = False
+    main_mode: int = 0
+    landed_state: int = 0
+
+
+class FailsafeMachine:
+    def __init__(self, settings: FailsafeSettings, airframe: Airframe, gains):
+        self.s = settings
+        self.airframe = airframe
+        self.gains = gains
+        self.dt_s = 1.0 / settings.control.rate_hz
+        # one controller per possible failure, designed now: the LQR design takes
+        # milliseconds, which must not delay the first override
+        self.controllers = {
+            m.number: make_controller(settings.control.controller, airframe, m.number, gains, self.dt_s) for m in airframe.motors
+        }
+        self.status = VehicleStatus()
+        self.phase = Phase.MONITORING
+        self.last_sample: Sample | None = None
+        self._reset_flight()
+
+    def _reset_flight(self) -> None:
+        self.detection: Detection | None = None
+        self.controller = None
+        self.birotor = None
+        self.landing: LandingPlan | None = None
+        self.engage_time_s: float | None = None  # vehicle clock
+        self.engage_pos_ned_m = None
+        self.mode_requested_at: float | None = None
+        self.mode_requests = 0
+        self.touchdown_time_s: float | None = None
+        self.ramp_from: tuple | None = None
+        self.landed_since_s: float | None = None
+        self.stale = False
+        self.last_controls: tuple | None = None
+        self.internals: Internals | None = None
+
+    # ---- helpers ---------------------------------------------------------------------
+    def _fractions(self, speeds) -> tuple[float, float, float, float]:
+        wmax = self.airframe.motor_speed_max_rad_s
+        return tuple(min(1.0, max(0.0, w / wmax)) for w in speeds)  # type: ignore[return-value]
+
+    def safe_descent_controls(self) -> tuple[float, float, float, float]:
+        """Both running motors equal, thrust a fraction of the weight: a slow level-ish descent."""
+        af = self.airframe
+        w = math.sqrt(self.s.control.safe_descent_thrust_fraction * af.mass_kg * af.gravity_m_s2 / (2.0 * af.thrust_coeff_n_s2))
+        speeds = [0.0] * 4
+        speeds[self.birotor.plus_motor - 1] = w
+        speeds[self.birotor.minus_motor - 1] = w
+        return self._fractions(speeds)
+
+    def _flying(self) -> bool:
+        if self.status.landed_state == MAV_LANDED_STATE_IN_AIR:
+            return True
+        return self.status.armed and self.status.landed_state != MAV_LANDED_STATE_ON_GROUND
+
+    # ---- inputs --------------------------------------------------------------------------
+    def on_status(self, armed: bool, main_mode: int, landed_state: int | None, now_s: float) -> list:
+        was_armed = self.status.armed
+        self.status.armed = armed
+        self.status.main_mode = main_mode
+        if landed_state is not None:
+            self.status.landed_state = landed_state
+        acts: list = []
+        if self.phase is Phase.ENGAGING and main_mode == PX4_MAIN_MODE_OFFBOARD:
+            self.phase = Phase.LANDING
+            acts.append(Event("offboard_confirmed", {"mode_requests": self.mode_requests}))
+        elif self.phase in (Phase.LANDING, Phase.TOUCHDOWN) and main_mode != PX4_MAIN_MODE_OFFBOARD and armed:
+            acts += self._abort(f"vehicle left OFFBOARD (main mode {main_mode}) during {self.phase.value}: handing control back")
+        elif self.phase in (Phase.ENGAGING, Phase.LANDING) and not armed:
+            acts += self._abort(f"vehicle disarmed during {self.phase.value}")
+        elif self.phase is Phase.TOUCHDOWN and not armed:
+            self.phase = Phase.DONE
+            acts += [Event("done", {"disarmed": True}), Release("landed and disarmed")]
+        elif self.phase in (Phase.DONE, Phase.ABORTED) and armed and not was_armed:
+            self.phase = Phase.MONITORING
+            self._reset_flight()
+            acts.append(Event("monitoring", {"reason": "vehicle armed again: new flight"}))
+        return acts
+
+    def on_detection(self, det: Detection, now_s: float) -> list:
+        if self.phase is Phase.MONITORING:
+            if not self._flying():
+                return [Event("detection_ignored", {"motor": det.motor, "source": det.source, "reason": "vehicle not flying"})]
+            return self._engage(det, now_s)
+        if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
+            b = self.birotor
+            if det.motor in b.off_motors:
+                return [Event("second_failure_same_axis", {"motor": det.motor, "note": "already off; no change"})]
+            return [Event("second_failure_out_of_scope", {
+                "motor": det.motor, "source": det.source,
+                "note": "a motor of the flying pair failed: outside the birotor method; continuing the best-effort descent",
+            })]  # fmt: skip
+        return []
+
+    def _engage(self, det: Detection, now_s: float) -> list:
+        self.detection = det
+        self.birotor = self.airframe.birotor(det.motor)
+        self.controller = self.controllers[det.motor]
+        self.controller.reset()
+        self.phase = Phase.ENGAGING
+        acts: list = [
+            Event("detected", {"motor": det.motor, "kind": det.kind, "source": det.source, "time_s": det.time_s, **det.evidence})
+        ]
+        sample = self.last_sample
+        if sample is not None:
+            self.engage_time_s = sample.time_s
+            self.engage_pos_ned_m = sample.state.pos_ned_m
+            controls = self._step(sample)
+            time_usec = sample.time_usec
+        else:
+            controls = self.safe_descent_controls()
+            time_usec = 0
+        self.last_controls = controls
+        acts.append(Override(time_usec, controls))
+        acts.append(SetMode(PX4_MAIN_MODE_OFFBOARD))
+        self.mode_requested_at = now_s
+        self.mode_requests = 1
+        acts.append(Event("engaging", {"off_motors": list(self.birotor.off_motors), "flying_motors": [self.birotor.plus_motor, self.birotor.minus_motor],
+                                       "controller": self.s.control.controller}))  # fmt: skip
+        return acts
+
+    def on_sample(self, sample: Sample, now_s: float) -> list:
+        self.last_sample = sample
+        acts: list = []
+        if self.stale:
+            self.stale = False
+            acts.append(Event("telemetry_resumed", {"time_s": sample.time_s}))
+        if self.phase is Phase.ENGAGING:
+            if self.engage_time_s is None:
+                self.engage_time_s = sample.time_s
+                self.engage_pos_ned_m = sample.state.pos_ned_m
+            if self.mode_requested_at is not None and now_s - self.mode_requested_at > self.s.engage.mode_timeout_s:
+                if self.mode_requests > self.s.engage.mode_retries:
+                    return acts + self._abort(f"vehicle did not enter OFFBOARD after {self.mode_requests} requests")
+                self.mode_requests += 1
+                self.mode_requested_at = now_s
+                acts.append(SetMode(PX4_MAIN_MODE_OFFBOARD))
+                acts.append(Event("offboard_retry", {"requests": self.mode_requests}))
+        if self.phase in (Phase.ENGAGING, Phase.LANDING):
+            if self.landing is None and self.engage_time_s is not None and sample.time_s > self.engage_time_s:
+                acts += self._make_plan(sample)
+            controls = self._step(sample)
+            acts += self._check_touchdown(sample)
+            if self.phase is not Phase.TOUCHDOWN:
+                self.last_controls = controls
+                acts.append(Override(sample.time_usec, controls))
+                return acts
+        if self.phase is Phase.TOUCHDOWN:
+            controls = self._ramp(sample)
+            if controls is None:
+                self.phase = Phase.DONE
+                acts += [Override(sample.time_usec, (0.0, 0.0, 0.0, 0.0)), Disarm(), Event("done", {"time_s": sample.time_s}),
+                         Release("landed: motors stopped, disarm sent")]  # fmt: skip
+            else:
+                self.last_controls = controls
+                acts.append(Override(sample.time_usec, controls))
+        return acts
+
+    def on_stale(self, age_s: float, now_s: float) -> list:
+        """Telemetry stopped for ``age_s`` (wall): hold the safe descent thrust."""
+        if self.phase not in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
+            return []
+        acts: list = []
+        if not self.stale:
+            self.stale = True
+            acts.append(Event("telemetry_stale", {"age_s": round(age_s, 3), "action": "safe descent thrust",
+                                                  "thrust_fraction_of_weight": self.s.control.safe_descent_thrust_fraction}))  # fmt: skip
+        controls = self.safe_descent_controls()
+        self.last_controls = controls
+        last = self.last_sample.time_usec if self.last_sample else 0
+        acts.append(Override(last, controls))
+        return acts
+
+    def shutdown(self, reason: str) -> list:
+        """The daemon is stopping: say what is handed back."""
+        if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
+            b = self.birotor
+            return self._abort(f"{reason} during {self.phase.value}: handing control back to the autopilot "
+                               f"(motors {b.off_motors[0]} and {b.off_motors[1]} off, the vehicle is a spinning birotor)")  # fmt: skip
+        return [Event("shutdown", {"reason": reason, "phase": self.phase.value})]
+
+    # ---- internals ------------------------------------------------------------------------
+    def _abort(self, why: str) -> list:
+        self.phase = Phase.ABORTED
+        return [Event("aborted", {"reason": why}), Release(why)]
+
+    def _make_plan(self, sample: Sample) -> list:
+        st = sample.state
+        try:
+            self.landing = plan_landing(self.s.planning, st.pos_ned_m, st.vel_ned_m_s, self.airframe.landing_gear_height_m)
+        except PlanError as exc:
+            # fall back to the bounds-chosen straight descent below the vehicle
+            fallback = dataclasses.replace(self.s.planning, path="line", site="below", duration_s=0.0)
+            self.landing = plan_landing(fallback, st.pos_ned_m, st.vel_ned_m_s, self.airframe.landing_gear_height_m)
+            self.engage_time_s = sample.time_s
+            return [Event("plan_fallback", {"error": str(exc)})]
+        self.engage_time_s = sample.time_s
+        lp = self.landing
+        return [Event("planned", {"site_ned_m": [round(v, 3) for v in lp.site_ned_m], "duration_s": round(lp.plan.duration_s, 2),
+                                  "descent_start_s": round(lp.descent_start_s, 2), "segments": len(lp.plan.segments),
+                                  "start_pos_ned_m": [round(v, 3) for v in st.pos_ned_m],
+                                  "start_vel_ned_m_s": [round(v, 3) for v in st.vel_ned_m_s]})]  # fmt: skip
+
+    def _setpoint(self, sample: Sample) -> Setpoint:
+        if self.landing is None:
+            p = self.engage_pos_ned_m or sample.state.pos_ned_m
+            return Setpoint(0.0, tuple(p), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        return self.landing.plan.update(sample.time_s - self.engage_time_s)
+
+    def _step(self, sample: Sample) -> tuple:
+        sp = self._setpoint(sample)
+        out = self.controller.update(sample.time_s, sample.state, sp)
+        st = sample.state
+        self.internals = Internals(
+            sample.time_s,
+            sp.t_s,
+            sp.pos_ned_m,
+            st.pos_ned_m,
+            st.vel_ned_m_s,
+            out.attitude_error_rad,
+            out.uncontrolled_angle_rad,
+            st.omega_frd_rad_s[2],
+            out.motor_speed_cmd_rad_s,
+            out.thrust_cmd_n,
+            out.saturated,
+            self.phase,
+        )
+        return self._fractions(out.motor_speed_cmd_rad_s)
+
+    def _check_touchdown(self, sample: Sample) -> list:
+        lp = self.landing
+        if lp is None or sample.time_s - self.engage_time_s < lp.descent_start_s:
+            return []
+        st = sample.state
+        on_ground = self.status.landed_state == MAV_LANDED_STATE_ON_GROUND
+        near = st.pos_ned_m[2] >= lp.contact_down_m - 0.03 and abs(st.vel_ned_m_s[2]) < self.s.touchdown.landed_speed_m_s
+        if near:
+            self.landed_since_s = self.landed_since_s if self.landed_since_s is not None else sample.time_s
+        else:
+            self.landed_since_s = None
+        settled = self.landed_since_s is not None and sample.time_s - self.landed_since_s >= self.s.touchdown.landed_hold_s
+        if on_ground or settled:
+            self.phase = Phase.TOUCHDOWN
+            self.touchdown_time_s = sample.time_s
+            self.ramp_from = self.last_controls
+            return [Event("touchdown", {"time_s": sample.time_s, "pos_ned_m": [round(v, 3) for v in st.pos_ned_m],
+                                        "vertical_speed_m_s": round(st.vel_ned_m_s[2], 3),
+                                        "by": "landed_state" if on_ground else "position"})]  # fmt: skip
+        return []
+
+    def _ramp(self, sample: Sample):
+        ramp = self.s.touchdown.ramp_s
+        frac = 0.0 if ramp <= 0.0 else 1.0 - (sample.time_s - self.touchdown_time_s) / ramp
+        if frac <= 0.0:
+            return None
+        k = math.sqrt(frac)  # thrust ~ speed^2 ramps linearly
+        return tuple(c * k for c in self.ramp_from)

@@ -1,0 +1,121 @@
+"""The daemon's configuration (``config/failsafe.toml``), loaded strictly.
+
+Paths inside the file are relative to it.  Every value has a unit; the file says
+where each comes from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from failsafe.config import ConfigError, from_dict, read_toml, spec
+from failsafe.controllers import REGISTRY
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    listen_host: str = spec()
+    listen_port: int = spec(ge=1, le=65535)
+    system_id: int = spec(ge=1, le=255)
+    component_id: int = spec(ge=1, le=255)
+    vehicle_system_id: int = spec(ge=1, le=255)
+    vehicle_component_id: int = spec(ge=1, le=255)
+    heartbeat_hz: float = spec(gt=0.0, le=10.0, unit="Hz")
+    lockstep: bool = spec()
+
+
+@dataclass(frozen=True)
+class DetectionSettings:
+    flag_persistence: int = spec(ge=1, le=100)
+    rpm_persistence: int = spec(ge=1, le=1000)
+    rpm_low_fraction: float = spec(gt=0.0, lt=1.0)
+    rpm_high_fraction: float = spec(gt=1.0, le=10.0)
+    rpm_min_command: float = spec(ge=0.0, le=1.0)
+    statustext: bool = spec()
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    stale_after_s: float = spec(gt=0.0, le=5.0, unit="s")
+    max_sample_skew_s: float = spec(ge=0.0, le=1.0, unit="s")
+    max_position_m: float = spec(gt=0.0, le=1e6, unit="m")
+    max_speed_m_s: float = spec(gt=0.0, le=1e3, unit="m/s")
+    max_rate_rad_s: float = spec(gt=0.0, le=1e3, unit="rad/s")
+
+
+@dataclass(frozen=True)
+class PlanningSettings:
+    path: str = spec(choices=("line", "semicircle"))
+    site: str = spec(choices=("below", "offset", "fixed"))
+    site_ne_m: tuple[float, ...] = spec(length=2, ge=-1e5, le=1e5, unit="m")
+    offset_ne_m: tuple[float, ...] = spec(length=2, ge=-1e4, le=1e4, unit="m")
+    ground_down_m: float = spec(ge=-1e4, le=1e4, unit="m")
+    approach_height_m: float = spec(ge=0.0, le=100.0, unit="m")
+    duration_s: float = spec(ge=0.0, le=600.0, unit="s")
+    descent_duration_s: float = spec(ge=0.0, le=600.0, unit="s")
+    hold_s: float = spec(ge=0.0, le=600.0, unit="s")
+    via_direction_ned: tuple[float, ...] = spec(length=3, ge=-1.0, le=1.0)
+    max_speed_m_s: float = spec(gt=0.0, le=20.0, unit="m/s")
+    max_descent_rate_m_s: float = spec(gt=0.0, le=10.0, unit="m/s")
+    max_acceleration_m_s2: float = spec(gt=0.0, le=20.0, unit="m/s^2")
+    touchdown_speed_m_s: float = spec(gt=0.0, le=2.0, unit="m/s")
+    touchdown_overshoot_m: float = spec(ge=0.0, le=2.0, unit="m")
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    controller: str = spec(choices=tuple(sorted(REGISTRY)))
+    gains: str = spec()
+    rate_hz: float = spec(ge=10.0, le=500.0, unit="Hz")
+    safe_descent_thrust_fraction: float = spec(gt=0.5, lt=1.0)
+
+
+@dataclass(frozen=True)
+class EngageSettings:
+    mode_timeout_s: float = spec(gt=0.0, le=10.0, unit="s")
+    mode_retries: int = spec(ge=0, le=20)
+
+
+@dataclass(frozen=True)
+class TouchdownSettings:
+    landed_speed_m_s: float = spec(gt=0.0, le=1.0, unit="m/s")
+    landed_hold_s: float = spec(ge=0.0, le=5.0, unit="s")
+    ramp_s: float = spec(ge=0.0, le=10.0, unit="s")
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    tlog_dir: str = spec()
+    format: str = spec(choices=("text", "json"))
+
+
+@dataclass(frozen=True)
+class FailsafeSettings:
+    airframe: str = spec()
+    link: LinkSettings = spec()
+    detection: DetectionSettings = spec()
+    telemetry: TelemetrySettings = spec()
+    planning: PlanningSettings = spec()
+    control: ControlSettings = spec()
+    engage: EngageSettings = spec()
+    touchdown: TouchdownSettings = spec()
+    log: LogSettings = spec()
+    base_dir: str = spec(default=".")
+
+    def path(self, rel: str) -> Path:
+        return (Path(self.base_dir) / rel).resolve()
+
+
+def load_settings(path: str | Path) -> FailsafeSettings:
+    path = Path(path)
+    data = read_toml(path)
+    if "base_dir" in data:
+        raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")
+    data["base_dir"] = str(path.resolve().parent)
+    s = from_dict(FailsafeSettings, data, str(path))
+    if s.planning.path == "semicircle" and not any(s.planning.via_direction_ned):
+        raise ConfigError(
+            str(path), "planning.via_direction_ned", s.planning.via_direction_ned, "a non-zero direction", "is zero"
+        )
+    return s

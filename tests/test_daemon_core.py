@@ -1,0 +1,330 @@
+"""The daemon's pure core: state assembly, detection, landing plans and the state machine."""
+
+import dataclasses
+import math
+
+import pytest
+from numpy.testing import assert_allclose
+
+from failsafe.airframe import load_airframe
+from failsafe.controllers import load_gains
+from failsafe.controllers.base import VehicleState
+from failsafe.detector import FailureDetector
+from failsafe.landing import plan_landing
+from failsafe.machine import Disarm, Event, FailsafeMachine, Override, Phase, Release, SetMode
+from failsafe.planner import PlanError
+from failsafe.settings import load_settings
+from failsafe.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, Sample, StateAssembler
+
+from .conftest import CONFIG
+
+SETTINGS = load_settings(CONFIG / "failsafe.toml")
+AIRFRAME = load_airframe(CONFIG / "airframes" / "paper_x.toml")
+GAINS = load_gains("reduced_attitude", CONFIG / "controllers" / "reduced_attitude.toml")
+LEVEL = (1.0, 0.0, 0.0, 0.0)
+
+
+def assembler():
+    t = SETTINGS.telemetry
+    return StateAssembler(t.max_sample_skew_s, t.max_position_m, t.max_speed_m_s, t.max_rate_rad_s)
+
+
+# ---- state assembly -----------------------------------------------------------------------
+
+
+def test_assembler_pairs_and_emits_once():
+    a = assembler()
+    assert a.add_attitude(Attitude(1.0, LEVEL, (0.0, 0.0, 0.1)))
+    assert a.take() is None  # no position yet
+    assert a.add_position(Position(1.0, (1.0, 2.0, -5.0), (0.0, 0.0, 0.0)))
+    s = a.take()
+    assert s.time_s == 1.0 and s.time_usec == 1_000_000 and s.state.pos_ned_m == (1.0, 2.0, -5.0)
+    assert a.take() is None
+
+
+@pytest.mark.parametrize(
+    "att, reason",
+    [
+        (Attitude(2.0, (math.nan, 0, 0, 0), (0, 0, 0)), "attitude_non_finite"),
+        (Attitude(2.0, LEVEL, (0, math.inf, 0)), "attitude_non_finite"),
+        (Attitude(2.0, (3.0, 0, 0, 0), (0, 0, 0)), "attitude_out_of_range"),
+        (Attitude(2.0, LEVEL, (0, 0, 500.0)), "attitude_out_of_range"),
+        (Attitude(1.0, LEVEL, (0, 0, 0)), "attitude_duplicate"),
+        (Attitude(0.5, LEVEL, (0, 0, 0)), "attitude_out_of_order"),
+    ],
+)
+def test_assembler_drops_and_counts_bad_attitude(att, reason):
+    a = assembler()
+    a.add_attitude(Attitude(1.0, LEVEL, (0, 0, 0)))
+    assert not a.add_attitude(att)
+    assert a.dropped[reason] == 1
+    assert a.attitude.time_s == 1.0
+
+
+def test_assembler_drops_bad_position_and_never_pairs_stale():
+    a = assembler()
+    assert not a.add_position(Position(1.0, (math.nan, 0, 0), (0, 0, 0)))
+    assert not a.add_position(Position(1.0, (0, 0, 1e9), (0, 0, 0)))
+    assert a.dropped["position_non_finite"] == 1 and a.dropped["position_out_of_range"] == 1
+    a.add_position(Position(1.0, (0, 0, -5), (0, 0, 0)))
+    a.add_attitude(Attitude(1.5, LEVEL, (0, 0, 0)))  # position 0.5 s older: stale pair
+    assert a.take() is None
+
+
+# ---- detection ----------------------------------------------------------------------------
+
+
+def detector(**changes):
+    return FailureDetector(dataclasses.replace(SETTINGS.detection, **changes), AIRFRAME.motor_speed_max_rad_s)
+
+
+def esc_info(t, flags=(0, 0, 0, 0), online=0b1111):
+    return EscInfo(t, 0, online, flags)
+
+
+def test_flag_detection_with_persistence():
+    d = detector(flag_persistence=2)
+    assert d.on_esc_info(esc_info(1.0, flags=(0, 64, 0, 0), online=0b1101)) == []  # one bad sample is not enough
+    assert d.on_esc_info(esc_info(1.01)) == []  # and it recovered
+    assert d.on_esc_info(esc_info(1.02, flags=(0, 64, 0, 0), online=0b1101)) == []
+    (det,) = d.on_esc_info(esc_info(1.03, flags=(0, 64, 0, 0), online=0b1101))
+    assert (det.motor, det.kind, det.source, det.time_s) == (2, "motor_off", "esc_failure_flags", 1.03)
+    assert det.evidence["failure_flags"] == 64
+    assert d.on_esc_info(esc_info(1.04, flags=(0, 64, 0, 0), online=0b1101)) == []  # reported once
+
+
+def test_offline_bit_alone_detects():
+    (det,) = detector().on_esc_info(esc_info(1.0, online=0b0111))
+    assert det.motor == 4 and det.source == "esc_offline"
+
+
+def full_speed_rpm(fraction):
+    return int(fraction * AIRFRAME.motor_speed_max_rad_s * 60 / (2 * math.pi))
+
+
+def test_propeller_loss_from_rpm_against_command():
+    d = detector(rpm_persistence=5)
+    d.on_outputs(ActuatorOutputs(1.0, (0.64, 0.64, 0.64, 0.64)))
+    normal = tuple(full_speed_rpm(0.64) for _ in range(4))
+    for k in range(20):
+        assert d.on_esc_status(EscStatus(1.0 + k * 0.01, 0, normal, (5.0,) * 4)) == []
+    spun_up = (normal[0], normal[1], int(normal[2] * 1.4), normal[3])
+    results = [d.on_esc_status(EscStatus(1.2 + k * 0.01, 0, spun_up, (5.0, 5.0, 0.4, 5.0))) for k in range(6)]
+    assert [len(r) for r in results] == [0, 0, 0, 0, 1, 0]
+    det = results[4][0]
+    assert (det.motor, det.kind, det.source) == (3, "propeller_loss", "rpm_high")
+    assert det.evidence["samples"] == 5
+
+
+def test_dead_motor_from_rpm_and_low_command_ignored():
+    d = detector(rpm_persistence=3)
+    d.on_outputs(ActuatorOutputs(1.0, (0.05, 0.6, 0.6, 0.6)))
+    dead = (0, full_speed_rpm(0.6), 0, full_speed_rpm(0.6))
+    out = [d.on_esc_status(EscStatus(1.0 + k * 0.01, 0, dead, (0.0,) * 4)) for k in range(3)]
+    assert out[2][0].motor == 3 and out[2][0].source == "rpm_low"
+    assert all(det.motor != 1 for r in out for det in r)  # motor 1 is commanded idle: not judged
+
+
+@pytest.mark.parametrize(
+    "text, motor",
+    [
+        ("ESC 2 failure: motor 2 offline", 2),
+        ("Motor 3 failed", 3),
+        ("motor 1 lost", 1),
+        ("Failure injected: motor 4 OFF (motor_off)", 4),
+    ],
+)
+def test_statustext_detection(text, motor):
+    (det,) = detector().on_statustext(text, 5.0)
+    assert det.motor == motor and det.source == "statustext"
+
+
+@pytest.mark.parametrize(
+    "text", ["Motor 2: failure cleared", "Arming denied: motor 2 failed", "Takeoff complete", "motor 9 failed"]
+)
+def test_statustext_non_detection(text):
+    assert detector().on_statustext(text, 5.0) == []
+
+
+# ---- landing plans --------------------------------------------------------------------------
+
+
+def test_plan_from_moving_start_to_site_below():
+    s = SETTINGS.planning
+    lp = plan_landing(s, (2.0, 1.0, -5.0), (1.5, -0.5, 0.2), AIRFRAME.landing_gear_height_m)
+    p0 = lp.plan.update(0.0)
+    assert_allclose(p0.pos_ned_m, (2.0, 1.0, -5.0), atol=1e-12)
+    assert_allclose(p0.vel_ned_m_s, (1.5, -0.5, 0.2), atol=1e-12)
+    assert lp.site_ned_m == (2.0, 1.0, s.ground_down_m)
+    end = lp.plan.update(lp.plan.duration_s)
+    assert_allclose(end.pos_ned_m, (2.0, 1.0, lp.contact_down_m + s.touchdown_overshoot_m), atol=1e-9)
+    assert lp.plan.peak_acceleration_m_s2() <= s.max_acceleration_m_s2 * (1 + 1e-6)
+    for seg in lp.plan.segments:
+        assert seg.peak_descent_rate_m_s() <= s.max_descent_rate_m_s + 1e-6
+
+
+def test_fixed_and_offset_sites():
+    s = dataclasses.replace(SETTINGS.planning, site="fixed", site_ne_m=(10.0, -3.0))
+    assert plan_landing(s, (0, 0, -5.0), (0, 0, 0), 0.1).site_ned_m[:2] == (10.0, -3.0)
+    s = dataclasses.replace(SETTINGS.planning, site="offset", offset_ne_m=(1.0, 2.0))
+    assert plan_landing(s, (3.0, 4.0, -5.0), (0, 0, 0), 0.1).site_ned_m[:2] == (4.0, 6.0)
+
+
+def test_semicircle_plan_passes_around():
+    s = dataclasses.replace(
+        SETTINGS.planning,
+        path="semicircle",
+        site="fixed",
+        site_ne_m=(0.0, 0.0),
+        via_direction_ned=(1.0, -1.0, 0.0),
+        duration_s=20.0,
+        descent_duration_s=25.0,
+        hold_s=15.0,
+    )
+    lp = plan_landing(s, (0.5, 0.5, -1.0), (0.0, 0.0, 0.0), 0.1)
+    assert_allclose(lp.plan.update(10.0).pos_ned_m, (0.5, 0.0, -1.0), atol=1e-9)
+    assert_allclose(lp.plan.update(20.0).pos_ned_m[:2], (0.0, 0.0), atol=1e-9)
+    assert lp.descent_start_s == pytest.approx(60.0)
+
+
+def test_too_short_fixed_duration_rejected():
+    s = dataclasses.replace(SETTINGS.planning, site="fixed", site_ne_m=(50.0, 0.0), duration_s=2.0)
+    with pytest.raises(PlanError, match=r"planning.duration_s = 2.0 s is too short"):
+        plan_landing(s, (0, 0, -5.0), (0, 0, 0), 0.1)
+
+
+# ---- state machine ----------------------------------------------------------------------------
+
+
+def sample(t, pos=(0.0, 0.0, -5.0), vel=(0.0, 0.0, 0.0), omega=(0.0, 0.0, 0.0)):
+    return Sample(t, int(round(t * 1e6)), VehicleState(pos, vel, LEVEL, omega))
+
+
+def flying_machine():
+    m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
+    m.on_status(True, 3, 2, 0.0)  # armed, POSCTL, in air
+    m.on_sample(sample(10.0), 0.0)
+    return m
+
+
+def detection(motor=2, t=10.0):
+    return detector().on_esc_info(
+        esc_info(t, flags=tuple(64 if i == motor - 1 else 0 for i in range(4)), online=0b1111 & ~(1 << (motor - 1)))
+    )[0]
+
+
+def kinds(actions):
+    return [type(a).__name__ for a in actions]
+
+
+def test_engage_sends_override_then_offboard():
+    m = flying_machine()
+    acts = m.on_detection(detection(2), 1.0)
+    assert kinds(acts) == ["Event", "Override", "SetMode", "Event"]
+    ov = acts[1]
+    assert ov.time_usec == 10_000_000
+    assert ov.controls[1] == 0.0 and ov.controls[0] == 0.0  # motor 2 and its X-frame opposite, motor 1
+    assert ov.controls[2] > 0.5 and ov.controls[3] > 0.5
+    assert acts[2] == SetMode(6)
+    assert m.phase is Phase.ENGAGING
+
+
+def test_not_flying_ignores_detection():
+    m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
+    m.on_status(False, 3, 1, 0.0)
+    acts = m.on_detection(detection(2), 0.0)
+    assert kinds(acts) == ["Event"] and acts[0].name == "detection_ignored"
+    assert m.phase is Phase.MONITORING
+
+
+def test_offboard_confirmation_plan_and_streaming():
+    m = flying_machine()
+    m.on_detection(detection(2), 1.0)
+    acts = m.on_sample(sample(10.01), 1.01)
+    assert any(isinstance(a, Event) and a.name == "planned" for a in acts)
+    assert isinstance(acts[-1], Override) and acts[-1].time_usec == 10_010_000
+    acts = m.on_status(True, 6, None, 1.02)
+    assert m.phase is Phase.LANDING and acts[0].name == "offboard_confirmed"
+
+
+def test_offboard_retries_then_aborts():
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    t, wall = 10.0, 0.0
+    retries = 0
+    while m.phase is Phase.ENGAGING:
+        t += 0.01
+        wall += 0.1
+        acts = m.on_sample(sample(t), wall)
+        retries += sum(isinstance(a, SetMode) for a in acts)
+        assert wall < 60
+    assert m.phase is Phase.ABORTED and retries == SETTINGS.engage.mode_retries
+    assert isinstance(acts[-1], Release)
+
+
+def test_stale_telemetry_holds_safe_descent():
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    acts = m.on_stale(0.2, 0.3)
+    assert acts[0].name == "telemetry_stale"
+    ov = acts[1]
+    w = math.sqrt(
+        SETTINGS.control.safe_descent_thrust_fraction
+        * AIRFRAME.mass_kg
+        * AIRFRAME.gravity_m_s2
+        / (2 * AIRFRAME.thrust_coeff_n_s2)
+    )
+    assert_allclose(sorted(ov.controls), [0.0, 0.0, w / AIRFRAME.motor_speed_max_rad_s, w / AIRFRAME.motor_speed_max_rad_s])
+    acts = m.on_sample(sample(10.5), 0.4)
+    assert acts[0].name == "telemetry_resumed"
+
+
+def test_second_failure_out_of_scope_keeps_descending():
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    m.on_status(True, 6, None, 0.1)
+    acts = m.on_detection(detection(3), 0.2)
+    assert acts[0].name == "second_failure_out_of_scope" and m.phase is Phase.LANDING
+    assert isinstance(m.on_sample(sample(10.02), 0.3)[-1], Override)
+
+
+def test_leaving_offboard_hands_back():
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    m.on_status(True, 6, None, 0.1)
+    acts = m.on_status(True, 3, None, 0.2)
+    assert m.phase is Phase.ABORTED and isinstance(acts[-1], Release) and "left OFFBOARD" in acts[0].fields["reason"]
+
+
+def test_touchdown_ramp_disarm_done_and_new_flight():
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    m.on_status(True, 6, None, 0.1)
+    t = 10.01
+    m.on_sample(sample(t), 0.1)  # plans
+    t += m.landing.descent_start_s + 0.1
+    m.on_sample(sample(t, pos=(0.0, 0.0, -1.0)), 0.2)
+    m.on_status(True, 6, 1, 0.3)  # the vehicle reports on-ground
+    acts = m.on_sample(sample(t + 0.01, pos=(0.0, 0.0, m.landing.contact_down_m)), 0.3)
+    assert m.phase is Phase.TOUCHDOWN and any(isinstance(a, Event) and a.name == "touchdown" for a in acts)
+    seen = []
+    for k in range(1, 100):
+        acts = m.on_sample(sample(t + 0.01 + k * 0.01, pos=(0.0, 0.0, m.landing.contact_down_m)), 0.3 + k * 0.01)
+        seen += acts
+        if m.phase is Phase.DONE:
+            break
+    overrides = [a for a in seen if isinstance(a, Override)]
+    assert all(a.controls[2] >= b.controls[2] for a, b in zip(overrides, overrides[1:]))  # ramps down
+    assert overrides[-1].controls == (0.0, 0.0, 0.0, 0.0)
+    assert any(isinstance(a, Disarm) for a in seen) and isinstance(seen[-1], Release)
+    m.on_status(False, 3, 1, 2.0)
+    acts = m.on_status(True, 3, 1, 3.0)
+    assert m.phase is Phase.MONITORING and acts[0].name == "monitoring"
+
+
+def test_shutdown_mid_landing_says_what_it_hands_back():
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    acts = m.shutdown("SIGTERM")
+    assert "handing control back" in acts[0].fields["reason"] and "motors 2 and 1 off" in acts[0].fields["reason"]
+    assert isinstance(acts[1], Release)
