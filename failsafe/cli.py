@@ -113,6 +113,53 @@ def cmd_design(args) -> int:
     return 0 if stable else 1
 
 
+def cmd_run(args) -> int:
+    import asyncio
+    import dataclasses
+    import signal
+
+    from failsafe.events import EventLog
+    from failsafe.service import FailsafeService
+    from failsafe.settings import load_settings
+
+    settings = load_settings(args.config)
+    if args.lockstep:
+        settings = dataclasses.replace(settings, link=dataclasses.replace(settings.link, lockstep=True))
+    log = EventLog(args.log_format or settings.log.format)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        async with FailsafeService(settings, connect=args.connect, log=log, tlog_path=args.tlog) as svc:
+            await svc.run(stop)
+
+    asyncio.run(main())
+    return 0
+
+
+def cmd_inject(args) -> int:
+    from failsafe.inject import InjectError, run_inject
+
+    try:
+        print(run_inject(args.motor, args.kind, args.connect, args.timeout))
+    except InjectError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from failsafe.flightlog import record_from_tlog
+    from failsafe.record import plot_fig3
+
+    record, summary = record_from_tlog(args.log)
+    for p in plot_fig3(record, args.out, title=f"{args.log}: {summary}"):
+        print(f"plot: {p}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="failsafe", description="Birotor emergency-landing failsafe for quadrotors.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -127,6 +174,23 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--failed-motor", type=int, default=2, help="the failed motor (1-based); default 2")
     sp.add_argument("--control-period", type=float, default=0.01, help="control period in s; default 0.01")
     sp.set_defaults(func=cmd_design)
+    sp = sub.add_parser("run", help="run the failsafe daemon")
+    sp.add_argument("--config", default="config/failsafe.toml", help="daemon config TOML")
+    sp.add_argument("--connect", help="udpin://HOST:PORT (listen, default from the config) or udpout://HOST:PORT")
+    sp.add_argument("--log-format", choices=("text", "json"), help="event log format (default from the config)")
+    sp.add_argument("--lockstep", action="store_true", help="acknowledge every sample for the SITL's lockstep clock")
+    sp.add_argument("--tlog", help="flight log path (default: a new file in the config's tlog_dir)")
+    sp.set_defaults(func=cmd_run)
+    sp = sub.add_parser("inject", help="inject (or clear) a motor failure through MAVSDK: MAV_CMD_INJECT_FAILURE")
+    sp.add_argument("--motor", type=int, required=True, help="1-based motor number, 0 for all")
+    sp.add_argument("--kind", default="off", help="off (fail the motor) or ok (clear the failure)")
+    sp.add_argument("--connect", default="udpin://0.0.0.0:14550", help="MAVSDK connection URL (default: the GCS port)")
+    sp.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle")
+    sp.set_defaults(func=cmd_inject)
+    sp = sub.add_parser("plot", help="draw Fig. 3-style plots from a flight log (.tlog)")
+    sp.add_argument("log", help="a .tlog written by failsafe run")
+    sp.add_argument("--out", required=True, help="output folder")
+    sp.set_defaults(func=cmd_plot)
     return ap
 
 

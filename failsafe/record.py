@@ -20,8 +20,7 @@ class FlightRecord:
     """One row per control step.  ``running_motors`` are the birotor's two motors (1-based)."""
 
     running_motors: tuple[int, int]
-    controlled_angle_name: str = "pitch (arm frame)"
-    uncontrolled_angle_name: str = "roll (arm frame)"
+    controller: str = "paper_pid"
     t_s: list = field(default_factory=list)
     pos_ned_m: list = field(default_factory=list)
     ref_pos_ned_m: list = field(default_factory=list)
@@ -50,6 +49,14 @@ class FlightRecord:
         self.yaw_rate_rad_s.append(yaw_rate_rad_s)
         self.motor_cmd_rad_s.append(tuple(motor_cmd_rad_s))
         self.saturated.append(bool(saturated))
+
+    @property
+    def controlled_angle_name(self) -> str:
+        return "thrust-axis" if self.controller == "reduced_attitude" else "pitch (arm frame)"
+
+    @property
+    def uncontrolled_angle_name(self) -> str:
+        return "roll (arm frame)"
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {

@@ -132,7 +132,7 @@ def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
     env = Environment(ground=True, ground_down_m=sc.touchdown.ground_down_m)
     plant = Plant(plant_af, state0, gyroscopics=sc.gyroscopics, env=env, dt_s=sc.physics_dt_s)
     sensor = Sensor(sc)
-    record = FlightRecord(running_motors=(birotor.plus_motor, birotor.minus_motor))
+    record = FlightRecord(running_motors=(birotor.plus_motor, birotor.minus_motor), controller=sc.controller)
 
     t_end = full.duration_s + TIMEOUT_MARGIN_S
     n_steps = int(math.ceil(t_end / dt_c))

@@ -1,0 +1,137 @@
+"""The boundary between MAVLink and the daemon's core: decode to SI dataclasses, encode commands.
+
+Units and frames are converted here, once: milliseconds and microseconds to seconds,
+PX4 custom modes to main-mode numbers, STATUSTEXT bytes to text.  Nothing outside this
+module and :mod:`failsafe.service` touches pymavlink.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from failsafe.mavlink import dialect as d
+from failsafe.mavlink import new_encoder, px4_mode_from_custom
+from failsafe.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position
+
+
+@dataclass(frozen=True)
+class Status:
+    armed: bool
+    main_mode: int
+
+
+@dataclass(frozen=True)
+class Landed:
+    landed_state: int
+
+
+@dataclass(frozen=True)
+class Text:
+    severity: int
+    text: str
+
+
+@dataclass(frozen=True)
+class SampleClose:
+    """HIGHRES_IMU: the SITL sends it last in each sample, so it closes the sample."""
+
+    time_s: float
+    time_usec: int
+
+
+@dataclass(frozen=True)
+class Ack:
+    command: int
+    result: int
+
+
+def _f(v) -> float:
+    return float(v)
+
+
+def decode(msg):
+    """The core object for a MAVLink message, or None if the daemon does not use it."""
+    mid = msg.get_msgId()
+    if mid == d.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+        return Attitude(msg.time_boot_ms * 1e-3, (_f(msg.q1), _f(msg.q2), _f(msg.q3), _f(msg.q4)),
+                        (_f(msg.rollspeed), _f(msg.pitchspeed), _f(msg.yawspeed)))  # fmt: skip
+    if mid == d.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        return Position(msg.time_boot_ms * 1e-3, (_f(msg.x), _f(msg.y), _f(msg.z)), (_f(msg.vx), _f(msg.vy), _f(msg.vz)))
+    if mid == d.MAVLINK_MSG_ID_HIGHRES_IMU:
+        return SampleClose(msg.time_usec * 1e-6, int(msg.time_usec))
+    if mid == d.MAVLINK_MSG_ID_ESC_INFO:
+        return EscInfo(msg.time_usec * 1e-6, int(msg.index), int(msg.info), tuple(int(f) for f in msg.failure_flags))
+    if mid == d.MAVLINK_MSG_ID_ESC_STATUS:
+        return EscStatus(msg.time_usec * 1e-6, int(msg.index), tuple(int(r) for r in msg.rpm), tuple(_f(c) for c in msg.current))
+    if mid == d.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS:
+        n = bin(int(msg.active) & 0xFFFFFFFF).count("1")
+        fr = tuple(_f(a) for a in msg.actuator[: max(n, 4)])
+        if not all(math.isfinite(v) for v in fr):
+            return None
+        return ActuatorOutputs(msg.time_usec * 1e-6, fr)
+    if mid == d.MAVLINK_MSG_ID_HEARTBEAT:
+        main, _ = px4_mode_from_custom(int(msg.custom_mode))
+        return Status(bool(msg.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED), main)
+    if mid == d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+        return Landed(int(msg.landed_state))
+    if mid == d.MAVLINK_MSG_ID_STATUSTEXT:
+        raw = msg.text if isinstance(msg.text, (bytes, bytearray)) else str(msg.text).encode("utf-8", "replace")
+        return Text(int(msg.severity), raw.split(b"\0", 1)[0].decode("utf-8", "replace"))
+    if mid == d.MAVLINK_MSG_ID_COMMAND_ACK:
+        return Ack(int(msg.command), int(msg.result))
+    return None
+
+
+class Codec:
+    """Encodes the daemon's outgoing messages (one MAVLink sequence per link)."""
+
+    def __init__(
+        self,
+        system_id: int,
+        component_id: int,
+        vehicle_system_id: int,
+        vehicle_component_id: int,
+        signing_key: bytes | None = None,
+    ):
+        self.enc = new_encoder(system_id, component_id)
+        self._log_enc = new_encoder(system_id, component_id)  # log-only frames must not use the wire's sequence
+        self.target = (vehicle_system_id, vehicle_component_id)
+        if signing_key:
+            self.enc.signing.secret_key = signing_key
+            self.enc.signing.link_id = 0
+            self.enc.signing.sign_outgoing = True
+            self.enc.signing.timestamp = 0
+
+    def _pack(self, msg) -> bytes:
+        return msg.pack(self.enc)
+
+    def heartbeat(self, system_status: int) -> bytes:
+        return self._pack(
+            d.MAVLink_heartbeat_message(d.MAV_TYPE_ONBOARD_CONTROLLER, d.MAV_AUTOPILOT_INVALID, 0, 0, system_status, 3)
+        )
+
+    def override(self, time_usec: int, controls) -> bytes:
+        c = [float(v) for v in controls] + [0.0] * (8 - len(controls))
+        return self._pack(d.MAVLink_set_actuator_control_target_message(time_usec, 0, self.target[0], self.target[1], c))
+
+    def command(self, command: int, *params: float) -> bytes:
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        return self._pack(d.MAVLink_command_long_message(self.target[0], self.target[1], command, 0, *p))
+
+    def set_mode_px4(self, main_mode: int) -> bytes:
+        return self.command(d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode)
+
+    def disarm(self) -> bytes:
+        return self.command(d.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)  # 21196: force, as PX4 accepts in flight
+
+    def message_interval(self, message_id: int, rate_hz: float) -> bytes:
+        return self.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz)
+
+    def lockstep_ack(self, time_usec: int) -> bytes:
+        return self._pack(d.MAVLink_timesync_message(0, time_usec))
+
+    def ctrl_record(self, time_usec: int, values) -> bytes:
+        data = [float(v) for v in values][:58]
+        data += [0.0] * (58 - len(data))
+        return d.MAVLink_debug_float_array_message(time_usec, b"ctrl", 0, data).pack(self._log_enc)
