@@ -51,6 +51,8 @@ COMPONENT_ID = 1
 MAX_DATAGRAMS_PER_POLL = 256  # per socket; a flood cannot starve the physics ticks
 FROZEN_REPUBLISH_S = 0.1  # wall s, telemetry period while an in-air start waits for a companion
 HEARTBEAT_BACKSTOP_S = 1.5  # wall s, a HEARTBEAT at least this often even when sim time stalls
+PEER_TIMEOUT_S = 5.0  # wall s, a peer that sent nothing for this long gets no more telemetry
+MAX_PEERS = 8  # peers served per link, besides the configured remote
 STATUSTEXT_REPEAT_S = 1.0  # wall s, identical STATUSTEXTs are sent at most this often
 NOTICE_REPEAT_S = 1.0  # wall s, a refusal of the same kind is logged (and STATUSTEXTed) at most this often
 NOTICES_PER_S = 20  # and at most this many refusals of any kind per wall second; the rest are counted
@@ -162,7 +164,7 @@ class Link:
         self.sock = bind_udp(host, port, f"{name} link")
         self.bound = self.sock.getsockname()
         self.remote = remote or (cfg.remote_host, cfg.remote_port)
-        self.last_peer: tuple[str, int] | None = None
+        self.peers: dict[tuple[str, int], float] = {}  # address -> wall time it last sent a valid frame
         self.enc = new_encoder(SYSTEM_ID, COMPONENT_ID)
         self.parser = new_parser()
         self.stats = LinkStats()
@@ -172,10 +174,20 @@ class Link:
             iv = 0 if hz <= 0 else max(period_us, int(round(1e6 / hz)))
             self.streams[msgid] = Stream(iv, iv)
 
+    def saw_peer(self, addr, now: float) -> None:
+        if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+            oldest = min(self.peers, key=self.peers.get)
+            del self.peers[oldest]
+        self.peers[addr] = now
+
     def targets(self):
-        if self.last_peer is None or self.last_peer == self.remote:
-            return (self.remote,)
-        return (self.remote, self.last_peer)
+        """The configured remote and every peer heard from recently (QGC, MAVSDK and an
+        operator's `failsafe inject` can share the GCS link, as with mavlink-router)."""
+        now = time.monotonic()
+        stale = [a for a, t in self.peers.items() if now - t > PEER_TIMEOUT_S]
+        for a in stale:
+            del self.peers[a]
+        return (self.remote, *(a for a in self.peers if a != self.remote))
 
     def send(self, msg, addr=None) -> None:
         buf = msg.pack(self.enc)
@@ -256,6 +268,7 @@ class Server:
         self._rejected_sources_seen: set = set()
         self._error_kinds_seen: set[str] = set()
         self._last_heartbeat_wall = -math.inf
+        self._hb_key: tuple | None = None
         self._esc_info_counter = 0
         self._msg_cache: dict[int, object] = {}
         self._cache_t_us = -1
@@ -402,6 +415,13 @@ class Server:
         """Send every stream that is due at the current sim time (all of them if ``force_all``)."""
         v = self.vehicle
         t = v.t_us
+        hb_key = (v.armed, v.mode)
+        if hb_key != self._hb_key and not force_all:
+            # a HEARTBEAT at once when the armed state or the mode changes, so a companion
+            # that asked for OFFBOARD sees it within a sample, not within a second
+            self._hb_key = hb_key
+            for link in self.links:
+                link.send(self._build(d.MAVLINK_MSG_ID_HEARTBEAT))
         if v.esc_changed:
             v.esc_changed = False
             for link in self.links:
@@ -678,7 +698,7 @@ class Server:
             link.stats.bad += res.bad
             link.stats.unknown += res.unknown
             if res.messages:
-                link.last_peer = addr
+                link.saw_peer(addr, time.monotonic())
             for msg in res.messages:
                 link.stats.messages += 1
                 try:
@@ -725,6 +745,7 @@ class Server:
             if self.companion is None:
                 self.companion = src
                 self.log(f"onboard: companion {src[0]}/{src[1]} accepted (first HEARTBEAT on the onboard link)")
+                link.send(self._build(d.MAVLINK_MSG_ID_HEARTBEAT))  # so it knows our state at once
         elif src not in self.gcs_peers and len(self.gcs_peers) < 64:
             self.gcs_peers.add(src)
             self.log(f"gcs: {src[0]}/{src[1]} connected")
