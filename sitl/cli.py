@@ -27,6 +27,7 @@ SUMMARY_KEYS = [
     ("saturated_steps", "", "{}"),
     ("touchdown_speed_m_s", "m/s", "{:.3f}"),
     ("touchdown_position_error_m", "m", "{:.4f}"),
+    ("max_altitude_loss_m", "m", "{:.3f}"),
     ("sim_time_s", "s", "{:.2f}"),
     ("wall_time_s", "s", "{:.2f}"),
 ]
@@ -41,9 +42,9 @@ def format_summary(report: dict) -> str:
         v = report[key]
         text = fmt.format(v) if not (isinstance(v, float) and math.isnan(v)) else "n/a"
         lines.append(f"  {key:<40} {text:>12} {unit}")
-    for key in ("detection_latency_ms", "engage_latency_ms"):
+    for key in ("detection_latency_ms", "engage_latency_ms", "override_in_effect_ms"):
         if key in report:
-            lines.append(f"  {key:<40} {report[key]:>12.1f} ms")
+            lines.append(f"  {key:<40} {report[key]:>12.3f} ms")
     return "\n".join(lines)
 
 
@@ -69,10 +70,17 @@ def cmd_scenario(args) -> int:
     from sitl.scenario import load_scenario
 
     sc = load_scenario(args.file).with_overrides(controller=args.controller, gyroscopics=args.gyroscopics, seed=args.seed)
-    if not args.offline:
-        print("error: loopback scenario runs need the failsafe daemon, which is not built yet; use --offline", file=sys.stderr)
-        return 2
-    report, record = run_offline(sc)
+    if args.offline:
+        report, record = run_offline(sc)
+    else:
+        from sitl.loopback import LoopbackError, run_loopback
+
+        work = Path(args.work_dir) if args.work_dir else Path("out") / "loopback" / f"{sc.name}-{sc.controller}-{sc.gyroscopics}"
+        try:
+            report, record = run_loopback(sc, work, lockstep=not args.realtime)
+        except LoopbackError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     print(format_summary(report))
     if args.report:
         write_report(report, args.report)
@@ -191,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=int, help="override the noise seed")
     sp.add_argument("--report", help="write the JSON report here")
     sp.add_argument("--plots", help="write Fig. 3-style PNG plots into this folder")
+    sp.add_argument("--realtime", action="store_true", help="loopback: wall-clock paced instead of lockstep")
+    sp.add_argument("--work-dir", help="loopback: folder for the generated configs, logs and flight logs")
     sp.set_defaults(func=cmd_scenario)
     sp = sub.add_parser(
         "table",

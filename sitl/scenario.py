@@ -14,7 +14,7 @@ from pathlib import Path
 from failsafe.airframe import Airframe, load_airframe
 from failsafe.config import ConfigError, from_dict, read_toml, spec
 from failsafe.controllers import REGISTRY, load_gains
-from failsafe.planner import Arc, Hold, Line, Plan
+from failsafe.planner import Arc, Hold, Line, Plan, Septic
 from sitl.physics import GYROSCOPICS
 
 
@@ -34,9 +34,10 @@ class StartSpec:
 @dataclass(frozen=True)
 class SegmentSpec:
     """One plan segment: ``line`` to ``to_ned_m``, ``semicircle`` to ``to_ned_m`` bulging
-    towards ``via_direction_ned``, or ``hold`` where the previous one ended."""
+    towards ``via_direction_ned``, ``hold`` where the previous one ended, or ``septic``
+    from the start's velocity to rest at ``to_ned_m`` (first segment only)."""
 
-    kind: str = spec(choices=("line", "semicircle", "hold"))
+    kind: str = spec(choices=("line", "semicircle", "hold", "septic"))
     duration_s: float = spec(gt=0.0, le=3600.0, unit="s")
     to_ned_m: tuple[float, ...] | None = spec(length=3, ge=-1e4, le=1e4, unit="m", default=None)
     via_direction_ned: tuple[float, ...] | None = spec(length=3, ge=-1.0, le=1.0, default=None)
@@ -73,6 +74,26 @@ class MismatchSpec:
 
 
 @dataclass(frozen=True)
+class LoopbackSpec:
+    """How to fly the scenario with the real processes (``sitl scenario FILE`` without --offline).
+
+    ``start = "air"``: the SITL starts in the [start] state with ``failed_motor`` already
+    failed, frozen until the daemon registers for lockstep.  ``"ground"``: MAVSDK arms
+    and takes off to ``takeoff_altitude_m``; after ``settle_s`` of settled hover,
+    ``failsafe inject`` fails ``failed_motor``.  ``failsafe`` and ``sitl`` hold dotted
+    overrides of config/failsafe.toml and config/sitl.toml (checked when those load).
+    """
+
+    start: str = spec(choices=("air", "ground"))
+    failure_kind: str = spec(choices=("motor_off", "propeller_loss"), default="motor_off")
+    takeoff_altitude_m: float = spec(gt=0.5, le=100.0, unit="m", default=5.0)
+    settle_s: float = spec(ge=0.0, le=60.0, unit="s wall", default=1.0)
+    timeout_s: float = spec(gt=0.0, le=3600.0, unit="s wall", default=300.0)
+    failsafe: dict | None = spec(default=None)
+    sitl: dict | None = spec(default=None)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = spec()
     description: str = spec()
@@ -90,15 +111,24 @@ class Scenario:
     noise: NoiseSpec = spec(default=NoiseSpec())
     mismatch: MismatchSpec = spec(default=MismatchSpec())
     max_acceleration_m_s2: float = spec(gt=0.0, le=50.0, unit="m/s^2", default=3.0)
+    loopback: LoopbackSpec | None = spec(default=None)
     # where the file lives; paths above are relative to it
     base_dir: str = spec(default=".")
 
     def _validate(self, source: str, prefix: str) -> None:
         for i, seg in enumerate(self.plan):
-            if seg.kind in ("line", "semicircle") and seg.to_ned_m is None:
+            if seg.kind in ("line", "semicircle", "septic") and seg.to_ned_m is None:
                 raise ConfigError(source, f"plan[{i}].to_ned_m", None, "a 3-vector in m", f"is missing for a {seg.kind}")
             if seg.kind == "semicircle" and seg.via_direction_ned is None:
                 raise ConfigError(source, f"plan[{i}].via_direction_ned", None, "a 3-vector", "is missing for a semicircle")
+            if seg.kind == "septic" and i != 0:
+                raise ConfigError(
+                    source,
+                    f"plan[{i}].kind",
+                    seg.kind,
+                    "'septic' as the first segment only (it starts from the start state)",
+                    "is not first",
+                )
             if seg.kind == "hold" and seg.to_ned_m is not None:
                 raise ConfigError(source, f"plan[{i}].to_ned_m", seg.to_ned_m, "no value (a hold stays put)", "is not allowed")
 
@@ -118,6 +148,8 @@ class Scenario:
         for seg in self.plan:
             if seg.kind == "line":
                 s = Line(here, seg.to_ned_m, seg.duration_s)
+            elif seg.kind == "septic":
+                s = Septic(here, tuple(self.start.vel_ned_m_s), (0.0, 0.0, 0.0), seg.to_ned_m, seg.duration_s)
             elif seg.kind == "semicircle":
                 s = Arc.semicircle(here, seg.to_ned_m, seg.via_direction_ned, seg.duration_s)
             else:

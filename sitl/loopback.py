@@ -1,0 +1,398 @@
+"""Loopback scenario runs: the real `sitl run` and `failsafe run` processes on loopback UDP.
+
+The harness is the only code that knows both processes.  It writes a SITL config and
+a daemon config for the scenario, starts both, flies the vehicle up through MAVSDK
+(ground starts) and injects the failure with `failsafe inject`, or lets the vehicle
+start in the air with the motor already failed.  It waits for the daemon to land,
+then builds the report from three sources: the SITL's truth log and report (ground
+truth, touchdown), the daemon's flight log (plan reference and controller
+internals) and the daemon's event log (detection, first override, plan).  Nothing is
+ever left running: both processes live in their own session and are killed, with
+their process groups, on every exit path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from failsafe.flightlog import IDX, ctrl_rows
+from failsafe.record import RAD_S_TO_RPM, FlightRecord
+from sitl.scenario import Scenario
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+BIN = Path(sys.executable).parent
+TRUTH_FIELDS = 18  # t_s, pos(3), vel(3), quat(4), omega(3), motor(4)
+
+
+class LoopbackError(RuntimeError):
+    """A loopback run could not be carried out (a process failed to start, a timeout...)."""
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _set(d: dict, dotted: str, value) -> None:
+    keys = dotted.split(".")
+    for k in keys[:-1]:
+        d = d.setdefault(k, {})
+    d[keys[-1]] = value
+
+
+def _flatten(prefix: str, table: dict) -> list[tuple[str, object]]:
+    out = []
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out += _flatten(key + ".", v)
+        else:
+            out.append((key, v))
+    return out
+
+
+@dataclass
+class Ports:
+    onboard_bind: int
+    daemon: int
+    gcs_bind: int
+    gcs_client: int
+
+
+def sitl_config(sc: Scenario, ports: Ports, out: Path) -> Path:
+    lb = sc.loopback
+    cfg = tomllib.loads((CONFIG / "sitl.toml").read_text())
+    _set(cfg, "seed", sc.seed)
+    _set(cfg, "vehicle.airframe", str(sc.path(sc.airframe)))
+    _set(cfg, "vehicle.gyroscopics", sc.gyroscopics)
+    _set(cfg, "vehicle.ground_down_m", sc.touchdown.ground_down_m)
+    _set(cfg, "vehicle.failure_kind", lb.failure_kind)
+    _set(cfg, "vehicle.physics_dt_s", sc.physics_dt_s)
+    _set(cfg, "vehicle.control_period_s", sc.control_period_s)
+    n = sc.noise
+    for key in ("pos_variance_m2", "vel_variance_m2_s2", "att_variance_rad2", "omega_variance_rad2_s2"):
+        _set(cfg, f"noise.{key}", getattr(n, key))
+    _set(cfg, "params.SYS_FAILURE_EN", 1)
+    _set(cfg, "params.MIS_TAKEOFF_ALT", lb.takeoff_altitude_m)
+    _set(cfg, "links.onboard.bind_port", ports.onboard_bind)
+    _set(cfg, "links.onboard.remote_port", ports.daemon)
+    _set(cfg, "links.gcs.bind_port", ports.gcs_bind)
+    _set(cfg, "links.gcs.remote_port", ports.gcs_client)
+    if lb.start == "air":
+        st = sc.start
+        cfg["start"] = {
+            "kind": "in_air",
+            "pos_ned_m": list(st.pos_ned_m),
+            "vel_ned_m_s": list(st.vel_ned_m_s),
+            "euler_deg": list(st.euler_deg),
+            "omega_frd_rad_s": list(st.omega_frd_rad_s),
+            "failed_motors": [sc.failed_motor],
+            "failure_kind": lb.failure_kind,
+        }
+    else:
+        cfg["start"] = {"kind": "ground", "pos_ned_m": [sc.start.pos_ned_m[0], sc.start.pos_ned_m[1], 0.0]}
+    for key, value in _flatten("", lb.sitl or {}):
+        _set(cfg, key, value)
+    path = out / "sitl.toml"
+    path.write_text(tomli_w.dumps(cfg))
+    return path
+
+
+def failsafe_config(sc: Scenario, ports: Ports, out: Path, lockstep: bool) -> Path:
+    lb = sc.loopback
+    cfg = tomllib.loads((CONFIG / "failsafe.toml").read_text())
+    _set(cfg, "airframe", str(sc.path(sc.airframe)))
+    _set(cfg, "link.listen_port", ports.daemon)
+    _set(cfg, "link.lockstep", lockstep)
+    _set(cfg, "control.controller", sc.controller)
+    _set(cfg, "control.gains", str(sc.path(sc.controllers_dir) / f"{sc.controller}.toml"))
+    _set(cfg, "planning.ground_down_m", sc.touchdown.ground_down_m)
+    _set(cfg, "log.tlog_dir", str(out))
+    for key, value in _flatten("", lb.failsafe or {}):
+        _set(cfg, key, value)
+    path = out / "failsafe.toml"
+    path.write_text(tomli_w.dumps(cfg))
+    return path
+
+
+class Processes:
+    """Child processes in their own sessions; ``close()`` leaves nothing behind."""
+
+    def __init__(self):
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
+        fh = log_path.open("w")
+        p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        fh.close()
+        self.procs.append((name, p))
+        return p
+
+    def stop(self, name: str, timeout_s: float = 10.0) -> None:
+        for n, p in self.procs:
+            if n == name and p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(5)
+
+    def close(self) -> None:
+        for n, _ in reversed(self.procs):
+            try:
+                self.stop(n, 5.0)
+            except ProcessLookupError:
+                pass
+
+
+class EventTail:
+    """Reads the daemon's JSON event log as it grows."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.pos = 0
+        self.events: list[dict] = []
+
+    def poll(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        with self.path.open() as fh:
+            fh.seek(self.pos)
+            chunk = fh.read()
+        lines = chunk.split("\n")
+        complete, rest = lines[:-1], lines[-1]
+        self.pos += len(chunk) - len(rest)
+        new = []
+        for line in complete:
+            line = line.strip()
+            if line.startswith("{"):
+                try:
+                    new.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue
+        self.events += new
+        return new
+
+    def first(self, name: str) -> dict | None:
+        return next((e for e in self.events if e.get("event") == name), None)
+
+
+def quiet_mavsdk() -> None:
+    """Keep MAVSDK's own log lines out of the harness's progress output."""
+    from mavsdk import log_subscribe
+
+    log_subscribe(lambda level, message, file, line: True)
+
+
+async def fly_up(url: str, altitude_m: float, settle_s: float, timeout_s: float, progress) -> None:
+    """Arm and take off through MAVSDK, wait until the hover is settled, then disconnect."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    quiet_mavsdk()
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as drone:
+        await drone.add_any_connection(url)
+        system = await drone.first_autopilot(timeout_s=timeout_s)
+        if system is None:
+            raise LoopbackError(f"MAVSDK found no autopilot on {url} within {timeout_s:g} s")
+        action, tel = ActionAsync(system), TelemetryAsync(system)
+        t0 = time.monotonic()
+        while not await tel.health_all_ok():
+            if time.monotonic() - t0 > timeout_s:
+                raise LoopbackError("the vehicle never reported health_all_ok")
+            await asyncio.sleep(0.1)
+        await action.set_takeoff_altitude(altitude_m)
+        await action.arm()
+        await action.takeoff()
+        progress(f"  armed, taking off to {altitude_m:g} m")
+        settled_since = None
+        while True:
+            pv = await tel.position_velocity_ned()
+            alt = -pv.position.down_m
+            ok = abs(alt - altitude_m) < 0.1 and abs(pv.velocity.down_m_s) < 0.1
+            now = time.monotonic()
+            settled_since = (settled_since or now) if ok else None
+            if settled_since is not None and now - settled_since >= settle_s:
+                progress(f"  hovering at {alt:.2f} m")
+                return
+            if now - t0 > timeout_s:
+                raise LoopbackError(f"no settled hover at {altitude_m} m within {timeout_s:g} s (altitude {alt:.2f} m)")
+            await asyncio.sleep(0.05)
+
+
+def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, progress=print) -> tuple[dict, FlightRecord]:
+    lb = sc.loopback
+    if lb is None:
+        raise LoopbackError(f"scenario {sc.name} has no [loopback] section; run it with --offline")
+    wall0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ports = Ports(free_port(), free_port(), free_port(), free_port())
+    sitl_cfg = sitl_config(sc, ports, out)
+    fs_cfg = failsafe_config(sc, ports, out, lockstep)
+    for old in ("sitl.json", "truth.npy", "failsafe.tlog", "failsafe.jsonl"):
+        (out / old).unlink(missing_ok=True)
+    procs = Processes()
+    with ExitStack() as stack:
+        stack.callback(procs.close)
+        clock = ["--lockstep"] if lockstep else []
+        sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(sitl_cfg), *clock, "--report", str(out / "sitl.json"),
+                                    "--truth-log", str(out / "truth.npy")], out / "sitl.log")  # fmt: skip
+        fs = procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(fs_cfg), "--log-format", "json",
+                                      "--tlog", str(out / "failsafe.tlog")], out / "failsafe.jsonl")  # fmt: skip
+        tail = EventTail(out / "failsafe.jsonl")
+        progress(
+            f"{sc.name}: loopback ({'lockstep' if lockstep else 'real time'}), {sc.controller}, {sc.gyroscopics} gyroscopics; logs in {out}"
+        )
+        deadline = time.monotonic() + lb.timeout_s
+        while tail.first("started") is None:
+            tail.poll()
+            _check_alive(sitl, fs, out)
+            if time.monotonic() > deadline:
+                raise LoopbackError("the daemon did not start")
+            time.sleep(0.05)
+        if lb.start == "ground":
+            asyncio.run(
+                fly_up(f"udpin://127.0.0.1:{ports.gcs_client}", lb.takeoff_altitude_m, lb.settle_s, lb.timeout_s, progress)
+            )
+            r = subprocess.run([str(BIN / "failsafe"), "inject", "--motor", str(sc.failed_motor), "--kind", "off",
+                                "--connect", f"udpin://127.0.0.1:{ports.gcs_client}"], capture_output=True, text=True, timeout=60)  # fmt: skip
+            progress(f"  failsafe inject --motor {sc.failed_motor}: {r.stdout.strip() or r.stderr.strip().splitlines()[-1]}")
+            if r.returncode != 0:
+                raise LoopbackError(f"failure injection refused: {r.stderr.strip()[-300:]}")
+        last_note = time.monotonic()
+        finished = None
+        while finished is None:
+            for e in tail.poll():
+                if e["event"] in ("detected", "engaging", "planned", "offboard_confirmed", "touchdown", "done", "aborted",
+                                  "second_failure_out_of_scope", "telemetry_stale", "plan_fallback"):  # fmt: skip
+                    extra = {k: e[k] for k in ("motor", "source", "duration_s", "vertical_speed_m_s", "reason") if k in e}
+                    progress(f"  t={e.get('sim_time_s') or 0:7.2f} s  {e['event']:<20} {extra if extra else ''}")
+                if e["event"] in ("done", "aborted"):
+                    finished = e["event"]
+                elif e["event"] == "vehicle_statustext" and str(e.get("text", "")).startswith("Touchdown: crashed"):
+                    progress(f"  vehicle: {e['text']}")
+                    finished = "crashed"
+            _check_alive(sitl, fs, out)
+            now = time.monotonic()
+            if now > deadline:
+                finished = "timeout"
+                progress(f"  timeout after {lb.timeout_s:g} s wall")
+            elif now - last_note > 5.0:
+                last_note = now
+                progress(f"  ... {now - wall0:.0f} s wall")
+            time.sleep(0.02)
+        time.sleep(0.3)  # let the SITL see the disarm
+        procs.stop("failsafe")
+        procs.stop("sitl")
+        tail.poll()
+    return build_loopback_report(sc, out, tail, finished, time.perf_counter() - wall0)
+
+
+def _check_alive(sitl, fs, out: Path) -> None:
+    for name, p, log in (("sitl run", sitl, "sitl.log"), ("failsafe run", fs, "failsafe.jsonl")):
+        if p.poll() is not None:
+            text = (out / log).read_text()[-800:] if (out / log).exists() else ""
+            raise LoopbackError(f"{name} exited with status {p.returncode}:\n{text}")
+
+
+def build_loopback_report(
+    sc: Scenario, out: Path, tail: EventTail, finished: str, wall_time_s: float
+) -> tuple[dict, FlightRecord]:
+    rep_path = out / "sitl.json"
+    if not rep_path.exists():
+        raise LoopbackError(f"the SITL wrote no report ({rep_path})")
+    srep = json.loads(rep_path.read_text())
+    truth = np.load(out / "truth.npy")
+    rows = np.array(ctrl_rows(out / "failsafe.tlog"))
+    detected, first, planned = tail.first("detected"), tail.first("first_override"), tail.first("planned")
+    failures = [f for f in srep.get("failures", []) if f.get("kind") != "ok"]
+    t_inject = failures[0]["t_s"] if failures else 0.0
+    rec = FlightRecord(running_motors=(0, 0), controller=sc.controller)
+    if len(rows):
+        rec.running_motors = (int(rows[0][IDX["running_motor_a"]]), int(rows[0][IDX["running_motor_b"]]))
+        t_truth = np.round(truth[:, 0] * 1e6).astype(np.int64)
+        index = {t: i for i, t in enumerate(t_truth)}
+        for r in rows:
+            i = index.get(int(round(r[IDX["time_s"]] * 1e6)))
+            if i is None:
+                continue
+            rec.append(r[IDX["time_s"]], truth[i, 1:4], (r[IDX["ref_n_m"]], r[IDX["ref_e_m"]], r[IDX["ref_d_m"]]), r[IDX["attitude_error_rad"]],
+                       r[IDX["uncontrolled_angle_rad"]], truth[i, 13], r[IDX["motor1_rad_s"] : IDX["motor4_rad_s"] + 1], bool(r[IDX["saturated"]]))  # fmt: skip
+    a = rec.arrays()
+    t = a["t_s"]
+    plan_t0 = planned["sim_time_s"] if planned else (t[0] if len(t) else 0.0)
+    descent = plan_t0 + (planned["descent_start_s"] if planned else math.inf)
+    tracked = t <= descent
+    after = tracked & (t >= t[0] + 1.0) if len(t) else tracked
+    err = np.linalg.norm(a["ref_pos_ned_m"] - a["pos_ned_m"], axis=1) if len(t) else np.array([])
+    running = [m - 1 for m in rec.running_motors]
+    rpm = a["motor_cmd_rad_s"][after][:, running] * RAD_S_TO_RPM if len(t) else np.array([])
+    touch = [td for td in srep.get("touchdowns", []) if td["t_s"] >= t_inject]
+    td = touch[0] if touch else None
+    outcome = td["outcome"] if td else ("timeout" if finished == "timeout" else "diverged")
+    if finished == "aborted" and not td:
+        outcome = "diverged"
+    site = planned["site_ned_m"] if planned else None
+    yaw = a["yaw_rate_rad_s"]
+    steady_win = tracked & (t >= descent - 5.0)
+
+    def mx(v):
+        return float(np.max(v)) if len(v) else float("nan")
+
+    sink = a["pos_ned_m"][tracked][:, 2] - a["ref_pos_ned_m"][tracked][:, 2] if len(t) else np.array([])
+    applied = srep.get("offboard", {}).get("first_applied_t_s")
+    report = {
+        "scenario": sc.name,
+        "controller": sc.controller,
+        "gyroscopics": sc.gyroscopics,
+        "mode": "loopback",
+        "outcome": outcome,
+        "max_position_error_m": mx(err[tracked]),
+        "rms_position_error_m": float(np.sqrt(np.mean(err[tracked] ** 2))) if tracked.any() else float("nan"),
+        "max_position_error_after_1s_m": mx(err[after]),
+        "max_abs_attitude_error_after_1s_deg": mx(np.degrees(np.abs(a["attitude_error_rad"][after]))),
+        "max_abs_uncontrolled_angle_deg": mx(np.degrees(np.abs(a["uncontrolled_angle_rad"][tracked]))),
+        "steady_yaw_rate_rad_s": float(np.mean(yaw[steady_win])) if steady_win.any() else float("nan"),
+        "yaw_rate_settling_s": float("nan"),
+        "motor_speed_rpm_min": float(np.min(rpm)) if rpm.size else float("nan"),
+        "motor_speed_rpm_max": float(np.max(rpm)) if rpm.size else float("nan"),
+        "saturated_steps": int(np.sum(a["saturated"])),
+        "max_position_error_descent_m": mx(err[~tracked]),
+        "touchdown_speed_m_s": td["vertical_speed_m_s"] if td else float("nan"),
+        "touchdown_tilt_deg": td["tilt_deg"] if td else float("nan"),
+        "touchdown_position_error_m": math.dist(td["pos_ned_m"][:2], site[:2]) if td and site else float("nan"),
+        "max_altitude_loss_m": max(0.0, mx(sink)) if sink.size else float("nan"),
+        "detection_latency_ms": (detected["time_s"] - t_inject) * 1e3 if detected else float("nan"),
+        "engage_latency_ms": first["engage_latency_ms"] if first and first.get("engage_latency_ms") is not None else float("nan"),
+        "override_in_effect_ms": (applied - t_inject) * 1e3 if applied is not None else float("nan"),
+        "sim_time_s": srep["sim_time_s"],
+        "wall_time_s": wall_time_s,
+        "seed": sc.seed,
+        "failed_motor": sc.failed_motor,
+        "daemon_result": finished,
+    }
+    if steady_win.any() and math.isfinite(report["steady_yaw_rate_rad_s"]):
+        s = report["steady_yaw_rate_rad_s"]
+        outside = np.nonzero((np.abs(yaw - s) > 0.02 * abs(s)) & tracked)[0]
+        report["yaw_rate_settling_s"] = float(t[outside[-1] + 1] - t[0]) if len(outside) and outside[-1] + 1 < len(t) else 0.0
+    return report, rec
