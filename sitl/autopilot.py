@@ -317,6 +317,14 @@ class Autopilot:
         self.yaw_sp = yaw_of(meas.quat_wxyz)
         return Result(ACCEPTED, "Hold")
 
+    def goto(self, target_ned_m, on_ground: bool) -> Result:
+        """DO_REPOSITION: hold at a new position (flown at the position loop's speed limits)."""
+        if not self.armed or on_ground:
+            return Result(DENIED, "Reposition denied: not flying (allowed: armed and in the air)")
+        self.mode = "hold"
+        self.hold_pos = tuple(float(v) for v in target_ned_m)
+        return Result(ACCEPTED, f"Reposition to N {target_ned_m[0]:.1f} E {target_ned_m[1]:.1f} D {target_ned_m[2]:.1f} m")
+
     def offboard(self) -> Result:
         self.mode = "offboard"
         return Result(ACCEPTED, "Offboard")

@@ -53,6 +53,7 @@ FROZEN_REPUBLISH_S = 0.1  # wall s, telemetry period while an in-air start waits
 HEARTBEAT_BACKSTOP_S = 1.5  # wall s, a HEARTBEAT at least this often even when sim time stalls
 PEER_TIMEOUT_S = 5.0  # wall s, a peer that sent nothing for this long gets no more telemetry
 MAX_PEERS = 8  # peers served per link, besides the configured remote
+RELATIVE_ALT_FRAMES = (d.MAV_FRAME_GLOBAL_RELATIVE_ALT, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 STATUSTEXT_REPEAT_S = 1.0  # wall s, identical STATUSTEXTs are sent at most this often
 NOTICE_REPEAT_S = 1.0  # wall s, a refusal of the same kind is logged (and STATUSTEXTed) at most this often
 NOTICES_PER_S = 20  # and at most this many refusals of any kind per wall second; the rest are counted
@@ -723,8 +724,11 @@ class Server:
                 self._on_command(msg.command, p, src, link, addr)
         elif mid == d.MAVLINK_MSG_ID_COMMAND_INT:
             if _addressed(msg):
-                p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-                self._on_command(msg.command, p, src, link, addr)
+                x, y = float(msg.x), float(msg.y)
+                if msg.command == d.MAV_CMD_DO_REPOSITION:
+                    x, y = x * 1e-7, y * 1e-7  # COMMAND_INT carries lat/lon in degE7
+                p = (msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z)
+                self._on_command(msg.command, p, src, link, addr, frame=msg.frame)
         elif mid == d.MAVLINK_MSG_ID_TIMESYNC:
             self._on_timesync(msg, src, link, addr)
         elif mid == d.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
@@ -847,7 +851,7 @@ class Server:
 
     # ---- commands ----------------------------------------------------------------------
 
-    def _on_command(self, command: int, p, src, link: Link, addr) -> None:
+    def _on_command(self, command: int, p, src, link: Link, addr, frame: int = 0) -> None:
         v = self.vehicle
         after = None
         if command == d.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -856,6 +860,8 @@ class Server:
             res = v.takeoff(p[6])
         elif command == d.MAV_CMD_NAV_LAND:
             res = v.land()
+        elif command == d.MAV_CMD_DO_REPOSITION:
+            res = v.reposition(p[4], p[5], p[6], relative_alt=frame in RELATIVE_ALT_FRAMES)
         elif command == d.MAV_CMD_DO_SET_MODE:
             res = self._set_mode(p)
         elif command == d.MAV_CMD_INJECT_FAILURE:

@@ -236,6 +236,38 @@ class Vehicle:
         lon = vc.origin_lon_deg + math.degrees(pos_ned_m[1] / (EARTH_RADIUS_M * math.cos(math.radians(vc.origin_lat_deg))))
         return lat, lon, vc.origin_alt_amsl_m - pos_ned_m[2]
 
+    def local(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> tuple[float, float, float]:
+        """Local NED of a geodetic point (the inverse of :meth:`geodetic`)."""
+        vc = self.cfg.vehicle
+        n = math.radians(lat_deg - vc.origin_lat_deg) * EARTH_RADIUS_M
+        e = math.radians(lon_deg - vc.origin_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(vc.origin_lat_deg))
+        return n, e, vc.origin_alt_amsl_m - alt_amsl_m
+
+    def reposition(self, lat_deg: float, lon_deg: float, alt_m: float, relative_alt: bool) -> Result:
+        """MAV_CMD_DO_REPOSITION: fly to a point and hold there (NaN keeps that coordinate)."""
+        here = self.sample.measurement().pos_ned_m
+        cur_lat, cur_lon, cur_alt = self.geodetic(here)
+        lat = cur_lat if math.isnan(lat_deg) else lat_deg
+        lon = cur_lon if math.isnan(lon_deg) else lon_deg
+        if math.isnan(alt_m):
+            alt = cur_alt
+        else:
+            alt = alt_m + self.home_amsl_m if relative_alt else alt_m
+        if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt) and -90 <= lat <= 90 and -180 <= lon <= 180):
+            return Result(
+                DENIED, f"Reposition denied: {lat_deg}, {lon_deg}, {alt_m} (allowed: finite lat/lon in degrees, altitude in m)"
+            )
+        target = self.local(lat, lon, alt)
+        if (
+            math.dist(target[:2], here[:2]) > 1000.0
+            or not self.cfg.vehicle.ground_down_m - 500.0 < target[2] < self.cfg.vehicle.ground_down_m - 0.5
+        ):
+            return Result(
+                DENIED,
+                f"Reposition denied: target {target[0]:.0f}/{target[1]:.0f}/{target[2]:.1f} m NED (allowed: within 1 km, 0.5..500 m up)",
+            )
+        return self.autopilot.goto(target, self.on_ground)
+
     def _event(self, severity: str, text: str, statustext: bool = True) -> None:
         self.events.append(Event(self.t_us, severity, text, statustext))
 
