@@ -83,6 +83,24 @@ def decode(msg):
     return None
 
 
+SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 10 us from it
+
+
+def sign(mav, key: bytes, *, outgoing: bool) -> None:
+    """Set up MAVLink 2 signing on a pymavlink MAVLink object, as mavutil.setup_signing does.
+
+    Incoming unsigned frames, and frames with a bad signature or an old timestamp, are then
+    rejected by the parser (they arrive as BAD_DATA and are dropped).
+    """
+    import time
+
+    mav.signing.secret_key = key
+    mav.signing.link_id = 0
+    mav.signing.sign_outgoing = outgoing
+    mav.signing.allow_unsigned_callback = None
+    mav.signing.timestamp = int((time.time() - SIGNING_EPOCH_S) * 100_000)
+
+
 class Codec:
     """Encodes the daemon's outgoing messages (one MAVLink sequence per link)."""
 
@@ -98,10 +116,7 @@ class Codec:
         self._log_enc = new_encoder(system_id, component_id)  # log-only frames must not use the wire's sequence
         self.target = (vehicle_system_id, vehicle_component_id)
         if signing_key:
-            self.enc.signing.secret_key = signing_key
-            self.enc.signing.link_id = 0
-            self.enc.signing.sign_outgoing = True
-            self.enc.signing.timestamp = 0
+            sign(self.enc, signing_key, outgoing=True)
 
     def _pack(self, msg) -> bytes:
         return msg.pack(self.enc)

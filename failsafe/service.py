@@ -24,7 +24,7 @@ from failsafe.airframe import load_airframe
 from failsafe.controllers import load_gains
 from failsafe.detector import FailureDetector
 from failsafe.events import EventLog
-from failsafe.link import Ack, Codec, Landed, SampleClose, Status, Text, decode
+from failsafe.link import Ack, Codec, Landed, SampleClose, Status, Text, decode, sign
 from failsafe.machine import Disarm, Event, FailsafeMachine, Override, Phase, Release, SetMode
 from failsafe.mavlink import bind_udp, dialect, new_parser, parse_datagram
 from failsafe.settings import FailsafeSettings
@@ -85,9 +85,11 @@ class FailsafeService:
         t = settings.telemetry
         self.assembler = StateAssembler(t.max_sample_skew_s, t.max_position_m, t.max_speed_m_s, t.max_rate_rad_s)
         ln = settings.link
-        self.codec = Codec(ln.system_id, ln.component_id, ln.vehicle_system_id, ln.vehicle_component_id)
+        self.codec = Codec(ln.system_id, ln.component_id, ln.vehicle_system_id, ln.vehicle_component_id, ln.signing_key)
         self.vehicle_id = (ln.vehicle_system_id, ln.vehicle_component_id)
         self.parser = new_parser()
+        if ln.signing_key:
+            sign(self.parser, ln.signing_key, outgoing=False)
         self.counters: Counter[str] = Counter()
         self.scheme, self.host, self.port = parse_connect(connect or f"udpin://{ln.listen_host}:{ln.listen_port}")
         self.peer: tuple[str, int] | None = (self.host, self.port) if self.scheme == "udpout" else None
@@ -119,7 +121,7 @@ class FailsafeService:
         self.transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         self.tlog = TlogWriter(self.tlog_path)
         where = f"{self.scheme}://{self.host}:{self.port}"
-        self.log("started", connect=where, controller=self.s.control.controller, airframe=self.airframe.name,
+        self.log("started", connect=where, controller=self.s.control.controller, airframe=self.airframe.name, signing=bool(self.s.link.signing_key),
                  rate_hz=self.s.control.rate_hz, lockstep=self.s.link.lockstep, tlog=str(self.tlog_path), phase=self.machine.phase.value)  # fmt: skip
         self._send(self.codec.heartbeat(dialect.MAV_STATE_ACTIVE))
         return self

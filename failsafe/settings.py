@@ -23,6 +23,23 @@ class LinkSettings:
     vehicle_component_id: int = spec(ge=1, le=255)
     heartbeat_hz: float = spec(gt=0.0, le=10.0, unit="Hz")
     lockstep: bool = spec()
+    signing_key_hex: str = spec(default="")
+
+    def _validate(self, source: str, prefix: str) -> None:
+        k = self.signing_key_hex
+        ok = k == "" or (len(k) == 64 and all(c in "0123456789abcdefABCDEF" for c in k))
+        if not ok:
+            raise ConfigError(
+                source,
+                prefix + "signing_key_hex",
+                "<hidden>",
+                "empty (signing off) or 64 hex digits (a 32-byte key)",
+                "is not a key",
+            )
+
+    @property
+    def signing_key(self) -> bytes | None:
+        return bytes.fromhex(self.signing_key_hex) if self.signing_key_hex else None
 
 
 @dataclass(frozen=True)
