@@ -15,8 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/sitl scenario config/scenarios/case_a.toml --offline --gyroscopics paper --controller paper_pid \
-		--report out/demo/case_a.json --plots out/demo
+	$(BIN)/sitl scenario config/scenarios/hover_failure.toml --report out/demo/hover_failure.json --plots out/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .
@@ -26,6 +25,8 @@ bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[bench]'
 	$(BIN)/python bench/physics.py
 	$(BIN)/python bench/controller.py
+	$(BIN)/python bench/vehicle.py
+	$(BIN)/python bench/daemon.py
 
 clean:
 	rm -rf $(VENV) out

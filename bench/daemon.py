@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import select
 import socket
@@ -183,21 +184,17 @@ def cpu_s(pid: int) -> float:
 
 
 def lockstep_rtf() -> str:
-    scen = ROOT / "config" / "scenarios" / "hover_failure.toml"
-    if not scen.exists():
-        return "n/a (config/scenarios/hover_failure.toml not shipped)"
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.monotonic()
-        r = subprocess.run(
-            [str(BIN / "sitl"), "scenario", str(scen), "--lockstep", "--report", f"{tmp}/r.json"], capture_output=True, text=True
-        )
-        wall = time.monotonic() - t0
-        import json
+    """Full chain in lockstep: the SITL waits for the daemon's answer to every sample."""
+    from sitl.loopback import run_loopback
+    from sitl.scenario import load_scenario
 
-        if r.returncode not in (0, 1) or not Path(f"{tmp}/r.json").exists():
-            return f"failed: {r.stderr[-300:]}"
-        rep = json.loads(Path(f"{tmp}/r.json").read_text())
-        return f"{rep['sim_time_s'] / wall:.1f} x real time (sim {rep['sim_time_s']:.1f} s in {wall:.1f} s wall, process start included)"
+    sc = load_scenario(ROOT / "config" / "scenarios" / "hover_failure.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        rep, _ = run_loopback(sc, tmp, lockstep=True, progress=lambda *a: None)
+        srep = json.loads((Path(tmp) / "sitl.json").read_text())
+    rtf = srep["runtime"]["real_time_factor"]
+    return (f"{rtf:.1f} x real time over the SITL's run ({rep['sim_time_s']:.1f} s sim: takeoff through MAVSDK, failure, landing; "
+            f"{rep['sim_time_s'] / rep['wall_time_s']:.1f} x with both process starts), outcome {rep['outcome']}")  # fmt: skip
 
 
 def main() -> None:

@@ -65,7 +65,7 @@ def test_free_running_lockstep_is_deterministic(tmp_path):
     assert a["sim_time_s"] == 20.0 and a["clock"] == "lockstep"
     assert deterministic(a) == deterministic(b)
     assert a["trajectory_sha256"] != c["trajectory_sha256"]
-    # no companion: nothing to wait for (its speed is measured in bench/sitl.py, not here)
+    # no companion: nothing to wait for (its speed is measured in bench/vehicle.py, not here)
     assert a["runtime"]["lockstep"] == {"peer": None, "registrations": 0, "timeouts": 0, "drops": 0}
     # it flew: holding position in the gusts
     assert a["outcome"] == "in_air"
