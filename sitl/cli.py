@@ -92,6 +92,53 @@ def cmd_scenario(args) -> int:
     return 0 if report["outcome"] == "landed" else 1
 
 
+def cmd_min_altitude(args) -> int:
+    """Bisection over the hover altitude of a ground-start loopback scenario."""
+    import dataclasses
+
+    from sitl.loopback import LoopbackError, run_loopback
+    from sitl.scenario import load_scenario
+
+    sc = load_scenario(args.file).with_overrides(controller=args.controller, gyroscopics=args.gyroscopics, seed=args.seed)
+    if sc.loopback is None or sc.loopback.start != "ground":
+        print(f'error: {args.file} needs a [loopback] section with start = "ground"', file=sys.stderr)
+        return 2
+    if not (0.5 < args.low < args.high <= 100.0):
+        print(f"error: --low {args.low} / --high {args.high} out of range (allowed: 0.5 < low < high <= 100 m)", file=sys.stderr)
+        return 2
+    work = Path(args.work_dir or Path("out") / "min_altitude" / sc.name)
+
+    def survives(alt: float) -> bool:
+        s = dataclasses.replace(sc, loopback=dataclasses.replace(sc.loopback, takeoff_altitude_m=alt))
+        try:
+            r, _ = run_loopback(s, work / f"{alt:.3f}", progress=lambda *a: None)
+        except LoopbackError as exc:
+            print(f"  {alt:6.3f} m: error {exc}")
+            return False
+        ok = r["outcome"] == "landed"
+        print(
+            f"  {alt:6.3f} m: {r['outcome']:<8} altitude lost {r['max_altitude_loss_m']:.3f} m, touchdown {r['touchdown_speed_m_s']:.2f} m/s"
+        )
+        return ok
+
+    print(f"{sc.name}: minimum hover altitude that survives motor {sc.failed_motor} failing ({sc.controller}, {sc.gyroscopics})")
+    lo, hi = args.low, args.high
+    if not survives(hi):
+        print(f"result: not survived even from {hi:g} m")
+        return 1
+    if survives(lo):
+        print(f"result: survived from the lowest altitude tried, {lo:g} m")
+        return 0
+    while hi - lo > args.tolerance:
+        mid = 0.5 * (lo + hi)
+        if survives(mid):
+            hi = mid
+        else:
+            lo = mid
+    print(f"result: minimum survivable hover altitude {hi:.2f} m (fails at {lo:.2f} m)")
+    return 0
+
+
 def cmd_table(args) -> int:
     from sitl.table import build_table, replace_block
 
@@ -202,6 +249,16 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--realtime", action="store_true", help="loopback: wall-clock paced instead of lockstep")
     sp.add_argument("--work-dir", help="loopback: folder for the generated configs, logs and flight logs")
     sp.set_defaults(func=cmd_scenario)
+    sp = sub.add_parser("min-altitude", help="search the lowest hover altitude from which a loopback failure is survived")
+    sp.add_argument("file", help="a ground-start loopback scenario, e.g. config/scenarios/hover_failure.toml")
+    sp.add_argument("--low", type=float, default=0.6, help="lowest altitude to try, m")
+    sp.add_argument("--high", type=float, default=5.0, help="highest altitude to try, m")
+    sp.add_argument("--tolerance", type=float, default=0.1, help="bisection stops at this bracket width, m")
+    sp.add_argument("--controller", choices=sorted(REGISTRY), help="override the scenario's controller")
+    sp.add_argument("--gyroscopics", choices=GYROSCOPICS, help="override the rotor-gyroscopics convention")
+    sp.add_argument("--seed", type=int, help="override the noise seed")
+    sp.add_argument("--work-dir", help="folder for the runs' logs")
+    sp.set_defaults(func=cmd_min_altitude)
     sp = sub.add_parser(
         "table",
         help="run every scenario with every controller and gyroscopics convention; print (and write) the comparison table",

@@ -359,7 +359,11 @@ def build_loopback_report(
     def mx(v):
         return float(np.max(v)) if len(v) else float("nan")
 
-    sink = a["pos_ned_m"][tracked][:, 2] - a["ref_pos_ned_m"][tracked][:, 2] if len(t) else np.array([])
+    # sink below the plan, with the plan moved to start at the altitude of the injection
+    # (it starts from the state measured a sample after it, which may already be lower)
+    z_inject = float(np.interp(t_inject, truth[:, 0], truth[:, 3])) if len(truth) else 0.0
+    offset = (planned["start_pos_ned_m"][2] - z_inject) if planned else 0.0
+    sink = a["pos_ned_m"][tracked][:, 2] - a["ref_pos_ned_m"][tracked][:, 2] + offset if len(t) else np.array([])
     applied = srep.get("offboard", {}).get("first_applied_t_s")
     report = {
         "scenario": sc.name,

@@ -1,0 +1,236 @@
+"""End to end: the real `sitl run` and `failsafe run` processes on loopback UDP.
+
+Each test flies a scenario through `sitl scenario`'s harness (lockstep unless noted):
+MAVSDK takes off, `failsafe inject` fails the motor (or the vehicle starts in the air
+with it failed), the daemon lands the vehicle.
+"""
+
+import asyncio
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+from datetime import datetime
+
+import pytest
+
+from failsafe.flightlog import ctrl_rows
+from sitl.loopback import BIN, EventTail, Ports, Processes, failsafe_config, free_port, quiet_mavsdk, run_loopback, sitl_config
+from sitl.offline import run_offline
+from sitl.scenario import load_scenario
+
+from .conftest import CONFIG
+
+SCEN = CONFIG / "scenarios"
+pytestmark = pytest.mark.slow
+
+
+def scenario(name, **over):
+    return load_scenario(SCEN / f"{name}.toml").with_overrides(**over)
+
+
+@pytest.fixture(scope="module")
+def hover_paper(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hover_paper")
+    report, record = run_loopback(
+        scenario("hover_failure", controller="paper_pid", gyroscopics="paper"), out, progress=lambda *a: None
+    )
+    return report, record, out
+
+
+def test_hover_failure_paper_pid_lands(hover_paper):
+    r, _, _ = hover_paper
+    assert r["outcome"] == "landed", r
+    assert r["touchdown_speed_m_s"] <= 0.5
+    assert r["touchdown_position_error_m"] <= 0.5
+
+
+def test_motor_off_is_acted_on_at_once(hover_paper):
+    """The first override, opposite motor at 0, is in effect in OFFBOARD within 20 ms of the injection."""
+    r, _, out = hover_paper
+    assert r["detection_latency_ms"] <= 10.0
+    assert math.isfinite(r["engage_latency_ms"]) and r["engage_latency_ms"] < 20.0
+    assert 0.0 <= r["override_in_effect_ms"] <= 20.0
+    events = [json.loads(line) for line in (out / "failsafe.jsonl").read_text().splitlines() if line.startswith("{")]
+    first = next(e for e in events if e["event"] == "first_override")
+    assert first["controls"][1] == 0.0 and first["controls"][3] == 0.0  # motor 2 and its opposite, motor 4
+    detected = next(e for e in events if e["event"] == "detected")
+    assert detected["source"] == "esc_failure_flags" and detected["failure_flags"] != 0
+
+
+def test_flight_log_is_a_tlog_and_plots(hover_paper, tmp_path):
+    _, _, out = hover_paper
+    tlog = out / "failsafe.tlog"
+    dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "HEARTBEAT,SET_ACTUATOR_CONTROL_TARGET", str(tlog)],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert dump.returncode == 0
+    assert "SET_ACTUATOR_CONTROL_TARGET" in dump.stdout and "HEARTBEAT" in dump.stdout
+    assert len(ctrl_rows(tlog)) > 1000  # controller internals at 100 Hz for the landing
+    p = subprocess.run(
+        [str(BIN / "failsafe"), "plot", str(tlog), "--out", str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "fig3.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_case_a_loopback_matches_offline(tmp_path):
+    sc = scenario("case_a", controller="paper_pid", gyroscopics="paper")
+    off = run_offline(sc)[0]
+    loop = run_loopback(sc, tmp_path, progress=lambda *a: None)[0]
+    assert loop["outcome"] == "landed"
+    assert loop["max_position_error_m"] <= 1.5 * off["max_position_error_m"]
+    assert loop["rms_position_error_m"] <= 1.5 * off["rms_position_error_m"]
+
+
+def test_hover_failure_reduced_attitude_physical(tmp_path):
+    r = run_loopback(scenario("hover_failure"), tmp_path, progress=lambda *a: None)[0]
+    assert r["controller"] == "reduced_attitude" and r["gyroscopics"] == "physical"
+    assert r["outcome"] == "landed"
+    assert r["touchdown_speed_m_s"] <= 0.5
+    assert r["touchdown_position_error_m"] <= 0.2
+
+
+def test_forward_flight_failure_lands(tmp_path):
+    r = run_loopback(scenario("forward_failure"), tmp_path, progress=lambda *a: None)[0]
+    assert r["outcome"] == "landed"
+    assert r["touchdown_speed_m_s"] <= 0.5
+
+
+def test_propeller_loss_detected_within_150ms(tmp_path):
+    sc = scenario("hover_failure")
+    sc = dataclasses.replace(sc, loopback=dataclasses.replace(sc.loopback, failure_kind="propeller_loss"))
+    r = run_loopback(sc, tmp_path, progress=lambda *a: None)[0]
+    assert r["detection_latency_ms"] <= 150.0
+    assert r["outcome"] == "landed"
+    events = [json.loads(x) for x in (tmp_path / "failsafe.jsonl").read_text().splitlines() if x.startswith("{")]
+    det = next(e for e in events if e["event"] == "detected")
+    assert det["source"] == "rpm_high" and det["kind"] == "propeller_loss" and det["motor"] == 2
+
+
+async def _aggressive_flight(url: str, proc: subprocess.Popen) -> int:
+    """Fly corner to corner of a 20 m square at full speed, changing height, until the SITL stops."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    quiet_mavsdk()
+    legs = 0
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as drone:
+        await drone.add_any_connection(url)
+        system = await drone.first_autopilot(timeout_s=30)
+        action, tel = ActionAsync(system), TelemetryAsync(system)
+        while not await tel.health_all_ok():
+            await asyncio.sleep(0.05)
+        await action.set_takeoff_altitude(5.0)
+        await action.arm()
+        await action.takeoff()
+        await asyncio.sleep(0.5)
+        home = await tel.home()
+        corners = [(10, 10, 8), (-10, 10, 3), (-10, -10, 8), (10, -10, 3)]
+        dlat = 1 / 111_111
+        dlon = 1 / (111_111 * math.cos(math.radians(home.latitude_deg)))
+        while proc.poll() is None:
+            n, e, up = corners[legs % 4]
+            try:
+                await action.goto_location(
+                    home.latitude_deg + n * dlat, home.longitude_deg + e * dlon, home.absolute_altitude_m + up, 0.0
+                )
+            except Exception:  # noqa: BLE001 - the SITL may stop between two legs
+                break
+            legs += 1
+            t0 = time.monotonic()
+            while proc.poll() is None and time.monotonic() - t0 < 0.4:
+                await asyncio.sleep(0.05)
+    return legs
+
+
+def test_no_false_alarm_in_ten_minutes_of_hover_and_aggressive_flight(tmp_path):
+    """600 s of sim time: gusty hover and full-speed legs between the corners of a 20 m square."""
+    sc = scenario("hover_failure")
+    sc = dataclasses.replace(
+        sc, loopback=dataclasses.replace(sc.loopback, sitl={"wind": {"gust_sd_m_s": 1.5, "wind_ned_m_s": [2.0, 1.0, 0.0]}})
+    )
+    ports = Ports(free_port(), free_port(), free_port(), free_port())
+    procs = Processes()
+    try:
+        s_cfg = sitl_config(sc, ports, tmp_path)
+        f_cfg = failsafe_config(sc, ports, tmp_path, lockstep=True)
+        sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--lockstep", "--duration", "600",
+                                    "--report", str(tmp_path / "sitl.json")], tmp_path / "sitl.log")  # fmt: skip
+        procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
+                                 "--tlog", str(tmp_path / "f.tlog")], tmp_path / "f.jsonl")  # fmt: skip
+        legs = asyncio.run(_aggressive_flight(f"udpin://127.0.0.1:{ports.gcs_client}", sitl))
+        sitl.wait(600)
+        procs.stop("failsafe")
+    finally:
+        procs.close()
+    rep = json.loads((tmp_path / "sitl.json").read_text())
+    assert rep["sim_time_s"] >= 599.0 and rep["max_altitude_m"] >= 7.5
+    assert legs >= 50
+    tail = EventTail(tmp_path / "f.jsonl")
+    tail.poll()
+    names = [e["event"] for e in tail.events]
+    assert "started" in names and "stopped" in names
+    assert not any(n in ("detected", "engaging", "first_override") for n in names), [
+        e for e in tail.events if e["event"] == "detected"
+    ]
+
+
+def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
+    """Real time: the SITL process is frozen (SIGSTOP) for 0.5 s mid-landing."""
+    sc = scenario("case_a")
+    ports = Ports(free_port(), free_port(), free_port(), free_port())
+    procs = Processes()
+    try:
+        s_cfg = sitl_config(sc, ports, tmp_path)
+        f_cfg = failsafe_config(sc, ports, tmp_path, lockstep=False)
+        sitl = procs.start(
+            "sitl",
+            [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--report", str(tmp_path / "sitl.json")],
+            tmp_path / "sitl.log",
+        )
+        fs = procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json", "--tlog", str(tmp_path / "f.tlog")],
+                         tmp_path / "f.jsonl")  # fmt: skip
+        tail = EventTail(tmp_path / "f.jsonl")
+        t0 = time.monotonic()
+        while tail.first("offboard_confirmed") is None:
+            tail.poll()
+            assert time.monotonic() - t0 < 30, tail.events
+            time.sleep(0.05)
+        time.sleep(1.0)
+        os.kill(sitl.pid, signal.SIGSTOP)
+        time.sleep(0.5)
+        os.kill(sitl.pid, signal.SIGCONT)
+        time.sleep(1.0)
+        fs.send_signal(signal.SIGTERM)
+        fs.wait(10)
+        tail.poll()
+    finally:
+        procs.close()
+    # (a frozen in-air start may show a first, short stale spell at t = 0: skip it)
+    ev = tail.events
+    i = next(k for k, e in enumerate(ev) if e["event"] == "telemetry_stale" and e["sim_time_s"] >= 0.5)
+    stale = ev[i]
+    resumed = next(e for e in ev[i:] if e["event"] == "telemetry_resumed")
+    assert stale["action"] == "safe descent thrust"
+    # SIGTERM mid-landing: it says what it hands back
+    aborted = tail.first("aborted")
+    assert aborted and "handing control back" in aborted["reason"] and "SIGTERM" in aborted["reason"]
+    # the overrides sent while stale are the safe descent command: the running pair equal
+    from failsafe.tlog import read_tlog
+
+    def wall(e):
+        return datetime.fromisoformat(e["ts"].replace("Z", "+00:00")).timestamp()
+
+    t0, t1 = wall(stale), wall(resumed)
+    ov = [
+        m.controls
+        for ts, m in read_tlog(tmp_path / "f.tlog")
+        if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and t0 - 0.01 <= ts / 1e6 <= t1
+    ]
+    assert len(ov) >= 10  # the stream went on at the control rate
+    # case A flies motors 1 and 3 ('+' frame, motor 2 failed): equal speeds, the off pair at 0
+    assert all(c[1] == c[3] == 0.0 and c[0] == c[2] > 0.5 for c in ov[1:-1]), ov[:5]
