@@ -146,8 +146,8 @@ def cmd_table(args) -> int:
     if not paths:
         print(f"error: no scenario files in {args.scenarios}", file=sys.stderr)
         return 2
-    print(f"running {len(paths)} scenarios x controllers x gyroscopics offline")
-    table = build_table(paths)
+    print(f"running {len(paths)} scenarios x controllers x gyroscopics {'offline and loopback' if args.loopback else 'offline'}")
+    table = build_table(paths, loopback=args.loopback)
     print(table)
     if args.readme:
         readme = Path(args.readme)
@@ -265,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--scenarios", default="config/scenarios", help="folder of scenario files")
     sp.add_argument("--readme", help="rewrite the table block in this file (e.g. README.md)")
+    sp.add_argument("--loopback", action="store_true", help="also fly each scenario's [loopback] section with the real processes")
     sp.set_defaults(func=cmd_table)
 
     rp = sub.add_parser("run", help="the vehicle process: MAVLink 2 over UDP (PX4 SITL ports), real time or lockstep")

@@ -26,24 +26,33 @@ def _cell(r: dict) -> str:
     return f"**{r['outcome']}**"
 
 
-def build_table(scenario_paths: list[Path], progress=print) -> str:
+def build_table(scenario_paths: list[Path], progress=print, loopback: bool = False, work_dir: Path | None = None) -> str:
     controllers = sorted(REGISTRY)
     cols = [(c, g) for c in controllers for g in GYROSCOPICS]
     lines = [
-        "| scenario | " + " | ".join(f"{c}, {g}" for c, g in cols) + " |",
-        "|---|" + "---|" * len(cols),
+        "| scenario | mode | " + " | ".join(f"{c}, {g}" for c, g in cols) + " |",
+        "|---|---|" + "---|" * len(cols),
     ]
     for path in scenario_paths:
         base = load_scenario(path)
-        cells = []
-        for c, g in cols:
-            progress(f"  {base.name}: {c}, {g} gyroscopics ...")
-            r, _ = run_offline(base.with_overrides(controller=c, gyroscopics=g))
-            cells.append(_cell(r))
-        lines.append(f"| `{base.name}` | " + " | ".join(cells) + " |")
+        modes = ["offline"] + (["loopback"] if loopback and base.loopback is not None else [])
+        for mode in modes:
+            cells = []
+            for c, g in cols:
+                progress(f"  {base.name} ({mode}): {c}, {g} gyroscopics ...")
+                sc = base.with_overrides(controller=c, gyroscopics=g)
+                if mode == "offline":
+                    r, _ = run_offline(sc)
+                else:
+                    from sitl.loopback import run_loopback
+
+                    r, _ = run_loopback(sc, (work_dir or Path("out/table")) / f"{base.name}-{c}-{g}", progress=lambda *a: None)
+                cells.append(_cell(r))
+            lines.append(f"| `{base.name}` | {mode} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(
-        "Offline runs, paper airframe, 10 ms control period. Each cell: outcome, max position error over the plan, touchdown speed."
+        "Each cell: outcome, max position error over the plan, touchdown speed. Offline: one process; loopback: the real "
+        "`sitl run` and `failsafe run` processes in lockstep. 10 ms control period; airframes as in each scenario file."
     )
     return "\n".join(lines)
 
