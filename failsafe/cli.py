@@ -195,10 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from failsafe.mavlink import PortInUseError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, PortInUseError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

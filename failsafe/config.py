@@ -155,7 +155,7 @@ def from_dict(cls: type[T], data: dict, source: str = "<config>", prefix: str = 
             source,
             prefix + key,
             data[key],
-            "keys " + ", ".join(sorted(fields)),
+            "keys " + ", ".join(sorted(k for k in fields if k != "base_dir")),
             "is an unknown key",
         )
     kwargs = {}

@@ -47,6 +47,7 @@ class FailureDetector:
         self._high_count = [0] * self.n
         self._outputs: ActuatorOutputs | None = None
         self.reported: set[int] = set()
+        self.rejected_outputs = 0
 
     def forget(self, motor: int) -> None:
         """Let ``motor`` be reported again (its detection was not acted on)."""
@@ -79,8 +80,22 @@ class FailureDetector:
                     out.append(d)
         return out
 
-    def on_outputs(self, m: ActuatorOutputs) -> None:
-        self._outputs = m
+    def on_outputs(self, m: ActuatorOutputs) -> bool:
+        """Take the commanded outputs (converted to fractions of full speed); False if they are
+        outside the configured scale, which would make every rpm comparison meaningless."""
+        if self.s.output_scale == "pwm":
+            lo, hi = self.s.pwm_min_us, self.s.pwm_max_us
+            fr = tuple((v - lo) / (hi - lo) for v in m.fractions)
+        else:
+            fr = m.fractions
+        if not all(-0.01 <= v <= 1.01 for v in fr[: self.n]):
+            self.rejected_outputs += 1
+            self._outputs = None  # judge nothing against a command we do not understand
+            self._low_count = [0] * self.n
+            self._high_count = [0] * self.n
+            return False
+        self._outputs = ActuatorOutputs(m.time_s, tuple(min(1.0, max(0.0, v)) for v in fr))
+        return True
 
     def on_esc_status(self, m: EscStatus) -> list[Detection]:
         out = []

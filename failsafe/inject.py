@@ -7,6 +7,7 @@ the vehicle's answer and raises :class:`InjectError` (exit status 1) on refusal.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 
 MAX_MOTOR = 8
@@ -21,7 +22,9 @@ class InjectError(RuntimeError):
         super().__init__(message)
 
 
-def check_args(motor: int, kind: str, connect: str) -> None:
+def check_args(motor: int, kind: str, connect: str, timeout_s: float = 10.0) -> None:
+    if not (math.isfinite(timeout_s) and 0.0 < timeout_s <= 600.0):
+        raise ValueError(f"--timeout = {timeout_s} is out of range (allowed: 0 < timeout <= 600 s)")
     if not 0 <= motor <= MAX_MOTOR:
         raise ValueError(f"--motor = {motor} is out of range (allowed: 1..{MAX_MOTOR}, or 0 for all motors)")
     if kind not in KINDS:
@@ -35,10 +38,11 @@ def check_args(motor: int, kind: str, connect: str) -> None:
 
 async def inject(motor: int, kind: str, connect: str, timeout_s: float = 10.0) -> str:
     """Inject (kind ``off``) or clear (``ok``) a motor failure; returns the result text."""
-    check_args(motor, kind, connect)
+    check_args(motor, kind, connect, timeout_s)
     from mavsdk import LogLevel, log_subscribe
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
     from mavsdk.asyncio.plugins.failure import FailureAsync, FailureError, FailureType, FailureUnit
+    from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 
     # MAVSDK's own log: only its warnings and errors reach the operator's terminal
     log_subscribe(lambda level, message, file, line: level not in (LogLevel.WARN, LogLevel.ERROR))
@@ -52,6 +56,15 @@ async def inject(motor: int, kind: str, connect: str, timeout_s: float = 10.0) -
         system = await drone.first_autopilot(timeout_s=timeout_s)
         if system is None:
             raise InjectError("NO_SYSTEM", f"no autopilot answered on {connect} within {timeout_s:g} s")
+        try:
+            # as MAVSDK's Failure plugin would once it has read the parameter: say plainly when injection is off
+            enabled = await ParamAsync(system).get_param_int("SYS_FAILURE_EN")
+        except ParamError:
+            enabled = None  # not a PX4-like vehicle, or no answer: let the command speak for itself
+        if enabled == 0:
+            raise InjectError(
+                "DISABLED", "vehicle answered DISABLED: it has SYS_FAILURE_EN = 0; set it to 1 to allow failure injection"
+            )
         failure = FailureAsync(system)
         ftype = FailureType.OFF if kind == "off" else FailureType.OK
         try:
@@ -60,7 +73,7 @@ async def inject(motor: int, kind: str, connect: str, timeout_s: float = 10.0) -
         except FailureError as exc:
             name = exc.result.name
             hints = {"DISABLED": "the vehicle has SYS_FAILURE_EN = 0; set it to 1 to allow failure injection",
-                     "DENIED": "the vehicle denied the command (see its STATUSTEXT)",
+                     "DENIED": "the vehicle denied the command",
                      "TIMEOUT": "the vehicle did not acknowledge the command"}  # fmt: skip
             raise InjectError(name, f"vehicle answered {name}: {hints.get(name, str(exc))}") from None
         what = "all motors" if motor == 0 else f"motor {motor}"

@@ -32,6 +32,7 @@ from failsafe.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Po
 from failsafe.tlog import CONTROLLER_CODES, PHASE_CODES, TlogWriter
 
 HIGHRES_FRESH_S = 0.5  # wall: while HIGHRES_IMU arrives this often, it closes each sample
+PEER_HOLD_S = 2.0  # wall: the vehicle's address changes only after it has been silent this long
 STATS_PERIOD_S = 10.0
 
 
@@ -83,7 +84,9 @@ class FailsafeService:
         self.machine = FailsafeMachine(settings, self.airframe, self.gains)
         self.detector = FailureDetector(settings.detection, self.airframe.motor_speed_max_rad_s)
         t = settings.telemetry
-        self.assembler = StateAssembler(t.max_sample_skew_s, t.max_position_m, t.max_speed_m_s, t.max_rate_rad_s)
+        self.assembler = StateAssembler(
+            t.max_sample_skew_s, t.max_position_m, t.max_speed_m_s, t.max_rate_rad_s, t.max_time_jump_s, t.resync_samples
+        )
         ln = settings.link
         self.codec = Codec(ln.system_id, ln.component_id, ln.vehicle_system_id, ln.vehicle_component_id, ln.signing_key)
         self.vehicle_id = (ln.vehicle_system_id, ln.vehicle_component_id)
@@ -93,6 +96,7 @@ class FailsafeService:
         self.counters: Counter[str] = Counter()
         self.scheme, self.host, self.port = parse_connect(connect or f"udpin://{ln.listen_host}:{ln.listen_port}")
         self.peer: tuple[str, int] | None = (self.host, self.port) if self.scheme == "udpout" else None
+        self.peer_seen_wall = -1e9
         if tlog_path is None:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             tlog_path = settings.path(settings.log.tlog_dir) / f"failsafe-{stamp}-{os.getpid()}.tlog"
@@ -164,11 +168,16 @@ class FailsafeService:
                 continue
             if self.scheme == "udpin" and self.peer != addr:
                 first = self.peer is None
+                if not first and now - self.peer_seen_wall < PEER_HOLD_S:
+                    self.counters["vehicle_id_other_address"] += 1
+                    continue  # the vehicle's id from a second address while the first is alive: not the vehicle
                 self.peer = addr
                 if first:
                     self.log("vehicle_found", address=f"{addr[0]}:{addr[1]}")
                     self._send(self.codec.heartbeat(dialect.MAV_STATE_ACTIVE))
                     self._request_streams()
+            if addr == self.peer:
+                self.peer_seen_wall = now
             try:
                 self._dispatch(decode(msg), now)
             except Exception as exc:  # noqa: BLE001 - nothing from the network may stop the daemon
@@ -181,10 +190,10 @@ class FailsafeService:
         if obj is None:
             return
         if isinstance(obj, Attitude):
-            if self.assembler.add_attitude(obj) and now - self.highres_wall > HIGHRES_FRESH_S:
+            if self.assembler.add_attitude(obj, now) and now - self.highres_wall > HIGHRES_FRESH_S:
                 self._maybe_sample(now)
         elif isinstance(obj, Position):
-            if self.assembler.add_position(obj) and now - self.highres_wall > HIGHRES_FRESH_S:
+            if self.assembler.add_position(obj, now) and now - self.highres_wall > HIGHRES_FRESH_S:
                 self._maybe_sample(now)
         elif isinstance(obj, SampleClose):
             self.highres_wall = now
@@ -198,7 +207,8 @@ class FailsafeService:
             for det in self.detector.on_esc_status(obj):
                 self._on_detection(det, now)
         elif isinstance(obj, ActuatorOutputs):
-            self.detector.on_outputs(obj)
+            if not self.detector.on_outputs(obj):
+                self.counters["outputs_out_of_scale"] += 1
         elif isinstance(obj, Status):
             self.status = obj
             self.seen_status = True

@@ -49,7 +49,16 @@ class DetectionSettings:
     rpm_low_fraction: float = spec(gt=0.0, lt=1.0)
     rpm_high_fraction: float = spec(gt=1.0, le=10.0)
     rpm_min_command: float = spec(ge=0.0, le=1.0)
+    output_scale: str = spec(choices=("fraction", "pwm"))
+    pwm_min_us: float = spec(ge=0.0, le=3000.0, unit="us")
+    pwm_max_us: float = spec(ge=0.0, le=3000.0, unit="us")
     statustext: bool = spec()
+
+    def _validate(self, source: str, prefix: str) -> None:
+        if self.pwm_max_us <= self.pwm_min_us:
+            raise ConfigError(
+                source, prefix + "pwm_max_us", self.pwm_max_us, f"> pwm_min_us = {self.pwm_min_us}", "is not above the minimum"
+            )
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,9 @@ class TelemetrySettings:
     max_position_m: float = spec(gt=0.0, le=1e6, unit="m")
     max_speed_m_s: float = spec(gt=0.0, le=1e3, unit="m/s")
     max_rate_rad_s: float = spec(gt=0.0, le=1e3, unit="rad/s")
+    max_time_jump_s: float = spec(gt=0.0, le=60.0, unit="s")
+    resync_samples: int = spec(ge=2, le=1000)
+    resync_silence_s: float = spec(gt=0.0, le=10.0, unit="s")
 
 
 @dataclass(frozen=True)

@@ -34,9 +34,9 @@ def assembler():
 
 def test_assembler_pairs_and_emits_once():
     a = assembler()
-    assert a.add_attitude(Attitude(1.0, LEVEL, (0.0, 0.0, 0.1)))
+    assert a.add_attitude(Attitude(1.0, LEVEL, (0.0, 0.0, 0.1)), 0.0)
     assert a.take() is None  # no position yet
-    assert a.add_position(Position(1.0, (1.0, 2.0, -5.0), (0.0, 0.0, 0.0)))
+    assert a.add_position(Position(1.0, (1.0, 2.0, -5.0), (0.0, 0.0, 0.0)), 0.0)
     s = a.take()
     assert s.time_s == 1.0 and s.time_usec == 1_000_000 and s.state.pos_ned_m == (1.0, 2.0, -5.0)
     assert a.take() is None
@@ -55,20 +55,59 @@ def test_assembler_pairs_and_emits_once():
 )
 def test_assembler_drops_and_counts_bad_attitude(att, reason):
     a = assembler()
-    a.add_attitude(Attitude(1.0, LEVEL, (0, 0, 0)))
-    assert not a.add_attitude(att)
+    a.add_attitude(Attitude(1.0, LEVEL, (0, 0, 0)), 0.0)
+    assert not a.add_attitude(att, 0.0)
     assert a.dropped[reason] == 1
     assert a.attitude.time_s == 1.0
 
 
 def test_assembler_drops_bad_position_and_never_pairs_stale():
     a = assembler()
-    assert not a.add_position(Position(1.0, (math.nan, 0, 0), (0, 0, 0)))
-    assert not a.add_position(Position(1.0, (0, 0, 1e9), (0, 0, 0)))
+    assert not a.add_position(Position(1.0, (math.nan, 0, 0), (0, 0, 0)), 0.0)
+    assert not a.add_position(Position(1.0, (0, 0, 1e9), (0, 0, 0)), 0.0)
     assert a.dropped["position_non_finite"] == 1 and a.dropped["position_out_of_range"] == 1
-    a.add_position(Position(1.0, (0, 0, -5), (0, 0, 0)))
-    a.add_attitude(Attitude(1.5, LEVEL, (0, 0, 0)))  # position 0.5 s older: stale pair
+    a.add_position(Position(1.0, (0, 0, -5), (0, 0, 0)), 0.0)
+    a.add_attitude(Attitude(1.5, LEVEL, (0, 0, 0)), 0.0)  # position 0.5 s older: stale pair
     assert a.take() is None
+
+
+def test_one_corrupt_timestamp_is_dropped():
+    a = assembler()
+    a.add_attitude(Attitude(1.0, LEVEL, (0, 0, 0)), 0.0)
+    assert not a.add_attitude(Attitude(4294967.295, LEVEL, (0, 0, 0)), 0.005)  # a jump of 49 days
+    assert a.dropped["attitude_time_jump"] == 1
+    assert all(a.add_attitude(Attitude(1.0 + 0.01 * k, LEVEL, (0, 0, 0)), 0.005 + 0.01 * k) for k in range(1, 20))
+
+
+def test_a_corrupt_first_timestamp_blinds_only_briefly():
+    a = assembler()
+    assert a.add_attitude(Attitude(4294967.295, LEVEL, (0, 0, 0)), 0.005)  # the very first sample is corrupt
+    accepted = []
+    for k in range(1, 60):
+        t = 1.0 + 0.01 * k
+        accepted.append(a.add_attitude(Attitude(t, LEVEL, (0, 0, 0)), 0.005 + 0.01 * k))
+    # dropped until the corrupt timeline has been silent 0.3 s and 5 live samples agree, then followed
+    first = accepted.index(True)
+    assert 29 <= first <= 31 and all(accepted[first:])
+    assert a.resyncs == 1 and a.dropped["attitude_out_of_order"] == first
+
+
+def test_reboot_is_followed_and_replays_never_take_over():
+    a = assembler()
+    for k in range(100):
+        a.add_attitude(Attitude(100.0 + 0.01 * k, LEVEL, (0, 0, 0)), 0.01 * k)
+    # an interleaved replay of old samples, many per live sample: never adopted
+    wall = 1.0
+    for k in range(50):
+        wall += 0.01
+        assert a.add_attitude(Attitude(101.0 + 0.01 * k, LEVEL, (0, 0, 0)), wall)
+        for j in range(10):
+            assert not a.add_attitude(Attitude(50.0 + 0.001 * (10 * k + j), LEVEL, (0, 0, 0)), wall + 0.0001 * j)
+    assert a.resyncs == 0
+    # the vehicle reboots: its clock restarts near zero and the old one falls silent
+    wall += 0.5
+    got = [a.add_attitude(Attitude(0.01 * k, LEVEL, (0, 0, 0)), wall + 0.01 * k) for k in range(1, 10)]
+    assert got == [False] * 4 + [True] * 5 and a.resyncs == 1
 
 
 # ---- detection ----------------------------------------------------------------------------
@@ -114,6 +153,20 @@ def test_propeller_loss_from_rpm_against_command():
     det = results[4][0]
     assert (det.motor, det.kind, det.source) == (3, "propeller_loss", "rpm_high")
     assert det.evidence["samples"] == 5
+
+
+def test_outputs_outside_the_scale_are_not_judged():
+    d = detector(rpm_persistence=2)
+    assert not d.on_outputs(ActuatorOutputs(1.0, (1500.0, 1500.0, 1500.0, 1500.0)))  # PWM values, fraction scale
+    healthy = tuple(full_speed_rpm(0.64) for _ in range(4))
+    assert all(d.on_esc_status(EscStatus(1.0 + k * 0.01, 0, healthy, (5.0,) * 4)) == [] for k in range(10))
+    assert d.rejected_outputs == 1
+    pwm = detector(rpm_persistence=2, output_scale="pwm")
+    assert pwm.on_outputs(ActuatorOutputs(1.0, (1640.0, 1640.0, 1640.0, 1640.0)))  # 0.64 of 1000..2000 us
+    assert all(pwm.on_esc_status(EscStatus(1.0 + k * 0.01, 0, healthy, (5.0,) * 4)) == [] for k in range(10))
+    spun = (healthy[0], int(healthy[1] * 1.4), healthy[2], healthy[3])
+    out = [pwm.on_esc_status(EscStatus(1.2 + k * 0.01, 0, spun, (5.0,) * 4)) for k in range(2)]
+    assert out[1][0].motor == 2 and out[1][0].kind == "propeller_loss"
 
 
 def test_dead_motor_from_rpm_and_low_command_ignored():
