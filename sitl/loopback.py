@@ -31,7 +31,8 @@ import numpy as np
 import tomli_w
 
 from failsafe.flightlog import IDX, ctrl_rows
-from failsafe.record import RAD_S_TO_RPM, FlightRecord
+from failsafe.record import FlightRecord
+from sitl.metrics import tracking_metrics
 from sitl.scenario import Scenario
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
@@ -343,22 +344,10 @@ def build_loopback_report(
     plan_t0 = planned["sim_time_s"] if planned else (t[0] if len(t) else 0.0)
     descent = plan_t0 + (planned["descent_start_s"] if planned else math.inf)
     tracked = t <= descent
-    after = tracked & (t >= t[0] + 1.0) if len(t) else tracked
-    err = np.linalg.norm(a["ref_pos_ned_m"] - a["pos_ned_m"], axis=1) if len(t) else np.array([])
-    running = [m - 1 for m in rec.running_motors]
-    rpm = a["motor_cmd_rad_s"][after][:, running] * RAD_S_TO_RPM if len(t) else np.array([])
     touch = [td for td in srep.get("touchdowns", []) if td["t_s"] >= t_inject]
     td = touch[0] if touch else None
     outcome = td["outcome"] if td else ("timeout" if finished == "timeout" else "diverged")
-    if finished == "aborted" and not td:
-        outcome = "diverged"
     site = planned["site_ned_m"] if planned else None
-    yaw = a["yaw_rate_rad_s"]
-    steady_win = tracked & (t >= descent - 5.0)
-
-    def mx(v):
-        return float(np.max(v)) if len(v) else float("nan")
-
     # sink below the plan, with the plan moved to start at the altitude of the injection
     # (it starts from the state measured a sample after it, which may already be lower)
     z_inject = float(np.interp(t_inject, truth[:, 0], truth[:, 3])) if len(truth) else 0.0
@@ -371,21 +360,11 @@ def build_loopback_report(
         "gyroscopics": sc.gyroscopics,
         "mode": "loopback",
         "outcome": outcome,
-        "max_position_error_m": mx(err[tracked]),
-        "rms_position_error_m": float(np.sqrt(np.mean(err[tracked] ** 2))) if tracked.any() else float("nan"),
-        "max_position_error_after_1s_m": mx(err[after]),
-        "max_abs_attitude_error_after_1s_deg": mx(np.degrees(np.abs(a["attitude_error_rad"][after]))),
-        "max_abs_uncontrolled_angle_deg": mx(np.degrees(np.abs(a["uncontrolled_angle_rad"][tracked]))),
-        "steady_yaw_rate_rad_s": float(np.mean(yaw[steady_win])) if steady_win.any() else float("nan"),
-        "yaw_rate_settling_s": float("nan"),
-        "motor_speed_rpm_min": float(np.min(rpm)) if rpm.size else float("nan"),
-        "motor_speed_rpm_max": float(np.max(rpm)) if rpm.size else float("nan"),
-        "saturated_steps": int(np.sum(a["saturated"])),
-        "max_position_error_descent_m": mx(err[~tracked]),
+        **tracking_metrics(rec, descent),
         "touchdown_speed_m_s": td["vertical_speed_m_s"] if td else float("nan"),
         "touchdown_tilt_deg": td["tilt_deg"] if td else float("nan"),
         "touchdown_position_error_m": math.dist(td["pos_ned_m"][:2], site[:2]) if td and site else float("nan"),
-        "max_altitude_loss_m": max(0.0, mx(sink)) if sink.size else float("nan"),
+        "max_altitude_loss_m": max(0.0, float(np.max(sink))) if sink.size else float("nan"),
         "detection_latency_ms": (detected["time_s"] - t_inject) * 1e3 if detected else float("nan"),
         "engage_latency_ms": first["engage_latency_ms"] if first and first.get("engage_latency_ms") is not None else float("nan"),
         "override_in_effect_ms": (applied - t_inject) * 1e3 if applied is not None else float("nan"),
@@ -395,8 +374,4 @@ def build_loopback_report(
         "failed_motor": sc.failed_motor,
         "daemon_result": finished,
     }
-    if steady_win.any() and math.isfinite(report["steady_yaw_rate_rad_s"]):
-        s = report["steady_yaw_rate_rad_s"]
-        outside = np.nonzero((np.abs(yaw - s) > 0.02 * abs(s)) & tracked)[0]
-        report["yaw_rate_settling_s"] = float(t[outside[-1] + 1] - t[0]) if len(outside) and outside[-1] + 1 < len(t) else 0.0
     return report, rec

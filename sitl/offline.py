@@ -18,8 +18,9 @@ import numpy as np
 from failsafe.airframe import Airframe
 from failsafe.controllers import VehicleState, make_controller
 from failsafe.planner import PEAK_VELOCITY_FACTOR, Line, Plan
-from failsafe.record import RAD_S_TO_RPM, FlightRecord
+from failsafe.record import FlightRecord
 from failsafe.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, tilt_deg
+from sitl.metrics import tracking_metrics
 from sitl.physics import (
     X_OMEGA,
     X_POS,
@@ -202,44 +203,16 @@ def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
 def build_report(
     sc, record: FlightRecord, plan: Plan, site, touchdown, outcome, saturated_steps, sim_time_s, wall_time_s
 ) -> dict:
-    """The scenario report.  Tracking figures cover the plan (the paper's run, up to the
-    end of its last segment); the descent onto the ground has its own keys."""
-    a = record.arrays()
-    t = a["t_s"]
-    err = np.linalg.norm(a["ref_pos_ned_m"] - a["pos_ned_m"], axis=1)
+    """The scenario report (tracking figures over the plan, see :mod:`sitl.metrics`)."""
     plan_end = plan.duration_s + sc.start.reaction_delay_s
-    tracked = t <= plan_end
-    after = tracked & (t >= 1.0)
-    running = [m - 1 for m in record.running_motors]
-    rpm = a["motor_cmd_rad_s"][after][:, running] * RAD_S_TO_RPM
-    yaw = a["yaw_rate_rad_s"]
-    steady_win = (t >= plan_end - 5.0) & tracked
-    steady = float(np.mean(yaw[steady_win])) if steady_win.any() else float("nan")
-    settle = float("nan")
-    if math.isfinite(steady) and outcome != "diverged":
-        outside = np.nonzero((np.abs(yaw - steady) > 0.02 * abs(steady)) & tracked)[0]
-        settle = (float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else float("nan")) if len(outside) else 0.0
-
-    def mx(v):
-        return float(np.max(v)) if len(v) else float("nan")
-
     return {
         "scenario": sc.name,
         "controller": sc.controller,
         "gyroscopics": sc.gyroscopics,
         "mode": "offline",
         "outcome": outcome,
-        "max_position_error_m": mx(err[tracked]),
-        "rms_position_error_m": float(np.sqrt(np.mean(err[tracked] ** 2))) if tracked.any() else float("nan"),
-        "max_position_error_after_1s_m": mx(err[after]),
-        "max_abs_attitude_error_after_1s_deg": mx(np.degrees(np.abs(a["attitude_error_rad"][after]))),
-        "max_abs_uncontrolled_angle_deg": mx(np.degrees(np.abs(a["uncontrolled_angle_rad"][tracked]))),
-        "steady_yaw_rate_rad_s": steady,
-        "yaw_rate_settling_s": settle,
-        "motor_speed_rpm_min": float(np.min(rpm)) if rpm.size else float("nan"),
-        "motor_speed_rpm_max": float(np.max(rpm)) if rpm.size else float("nan"),
+        **tracking_metrics(record, plan_end, settle=outcome != "diverged"),
         "saturated_steps": int(saturated_steps),
-        "max_position_error_descent_m": mx(err[~tracked]),
         "touchdown_speed_m_s": touchdown.vertical_speed_m_s if touchdown else float("nan"),
         "touchdown_tilt_deg": touchdown.tilt_deg if touchdown else float("nan"),
         "touchdown_position_error_m": math.dist(touchdown.pos_ned_m[:2], site[:2]) if touchdown else float("nan"),
