@@ -53,15 +53,21 @@ class Equilibrium:
 
 
 def arm_inertia_diag(airframe: Airframe, birotor: Birotor) -> tuple[float, float, float]:
+    """The inertia about the arm frame's axes; the model needs them to be principal axes."""
     ix, iy, iz = airframe.inertia_diag_kg_m2
     cb, sb = math.cos(birotor.arm_angle_rad), math.sin(birotor.arm_angle_rad)
-    return ix * cb * cb + iy * sb * sb, ix * sb * sb + iy * cb * cb, iz
+    jxy = (iy - ix) * sb * cb
+    jx, jy = ix * cb * cb + iy * sb * sb, ix * sb * sb + iy * cb * cb
+    if abs(jxy) > 1e-6 * max(jx, jy):
+        raise ValueError(
+            f"airframe {airframe.name}: the arm at {math.degrees(birotor.arm_angle_rad):.0f} deg is not a principal axis "
+            f"(Ix = {ix:g}, Iy = {iy:g} kg m^2); the reduced-attitude design needs Ix == Iy or an arm along x or y"
+        )
+    return jx, jy, iz
 
 
-def equilibrium(
-    airframe: Airframe, birotor: Birotor, thrust_n: float | None = None, gyroscopics: str = "physical"
-) -> Equilibrium:
-    """The spinning equilibrium at ``thrust_n`` (default: hover)."""
+def equilibrium(airframe: Airframe, birotor: Birotor, thrust_n: float | None = None) -> Equilibrium:
+    """The spinning equilibrium at ``thrust_n`` (default: hover), with the physical rotor momentum."""
     t = airframe.mass_kg * airframe.gravity_m_s2 if thrust_n is None else thrust_n
     kt = airframe.thrust_coeff_n_s2
     w = math.sqrt(t / (2.0 * kt))
@@ -69,8 +75,7 @@ def equilibrium(
     if foz <= 0.0:
         raise ValueError("body_friction_diag_n_m_s[2] must be > 0: without yaw friction the spin has no equilibrium")
     r = -birotor.spin_sign * airframe.drag_coeff_n_m_s2 * t / (kt * foz)
-    sign = birotor.spin_sign if gyroscopics == "physical" else 1
-    h = sign * airframe.rotor_inertia_kg_m2 * 2.0 * w
+    h = birotor.spin_sign * airframe.rotor_inertia_kg_m2 * 2.0 * w
     wmax2 = airframe.motor_speed_max_rad_s**2
     tmax = 2.0 * kt * wmax2
     l_arm = min(birotor.plus_x_m, -birotor.minus_x_m)
@@ -129,32 +134,13 @@ class Design:
         return float(np.max(self.rates.real))
 
 
-def design(
-    airframe: Airframe,
-    birotor: Birotor,
-    *,
-    q_diag,
-    r_weight: float,
-    decay_rate_rad_s: float,
-    dt_s: float,
-    design_thrust_fraction: float = 1.0,
-    gyroscopics: str = "physical",
-) -> Design:
-    eq = equilibrium(airframe, birotor, design_thrust_fraction * airframe.mass_kg * airframe.gravity_m_s2, gyroscopics)
+def design(airframe: Airframe, birotor: Birotor, *, q_diag, r_weight: float, decay_rate_rad_s: float, dt_s: float) -> Design:
+    """The LQR at the spinning hover."""
+    eq = equilibrium(airframe, birotor)
     a, b = linear_model(airframe, birotor, eq)
     ad, bd = discretise(a, b, dt_s)
     k = dlqr(ad, bd, np.diag(q_diag), np.array([[r_weight]]), decay_rate_rad_s, dt_s)
     return Design(eq, a, b, ad, bd, k, closed_loop_rates(ad, bd, k, dt_s))
-
-
-def rates_over_thrust(airframe: Airframe, birotor: Birotor, k: np.ndarray, dt_s: float, fractions, gyroscopics: str = "physical"):
-    """Closed-loop eigenvalues of the fixed gain ``k`` on the models at other thrusts (and spins)."""
-    out = []
-    for f in fractions:
-        eq = equilibrium(airframe, birotor, f * airframe.mass_kg * airframe.gravity_m_s2, gyroscopics)
-        ad, bd = discretise(*linear_model(airframe, birotor, eq), dt_s)
-        out.append((f, eq, closed_loop_rates(ad, bd, k, dt_s)))
-    return out
 
 
 def full_loop_matrix(
