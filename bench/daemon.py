@@ -29,15 +29,10 @@ import numpy as np
 
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
+from sitl.loopback import free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Vehicle:
@@ -111,7 +106,7 @@ class Vehicle:
 
 
 def reaction_latency(trials: int = 200) -> np.ndarray:
-    port = free_port()
+    (port,) = free_ports(1)
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.Popen(
             [str(BIN / "failsafe"), "run", "--config", str(ROOT / "config" / "failsafe.toml"), "--connect", f"udpin://127.0.0.1:{port}",
@@ -151,11 +146,11 @@ def reaction_latency(trials: int = 200) -> np.ndarray:
 
 def monitoring_cpu(duration_s: float = 20.0) -> tuple[float, float]:
     """(daemon %, sitl %) of one core while the real SITL streams telemetry in real time."""
-    ob, gcs, dport = free_port(), free_port(), free_port()
+    ob, gcs, dport, gcs_client = free_ports(4)
     with tempfile.TemporaryDirectory() as tmp:
         sitl = subprocess.Popen(
             [str(BIN / "sitl"), "run", "--onboard-bind", f"127.0.0.1:{ob}", "--onboard-remote", f"127.0.0.1:{dport}",
-             "--gcs-bind", f"127.0.0.1:{gcs}", "--gcs-remote", f"127.0.0.1:{free_port()}"],
+             "--gcs-bind", f"127.0.0.1:{gcs}", "--gcs-remote", f"127.0.0.1:{gcs_client}"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         fs = subprocess.Popen(

@@ -44,10 +44,21 @@ class LoopbackError(RuntimeError):
     """A loopback run could not be carried out (a process failed to start, a timeout...)."""
 
 
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports that were free a moment ago (all held at once while picking,
+    so that the kernel cannot hand out the same one twice)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
 
 
 def _set(d: dict, dotted: str, value) -> None:
@@ -74,6 +85,10 @@ class Ports:
     daemon: int
     gcs_bind: int
     gcs_client: int
+
+    @classmethod
+    def fresh(cls) -> Ports:
+        return cls(*free_ports(4))
 
 
 def sitl_config(sc: Scenario, ports: Ports, out: Path) -> Path:
@@ -247,7 +262,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
     wall0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ports = Ports(free_port(), free_port(), free_port(), free_port())
+    ports = Ports.fresh()
     sitl_cfg = sitl_config(sc, ports, out)
     fs_cfg = failsafe_config(sc, ports, out, lockstep)
     for old in ("sitl.json", "truth.npy", "failsafe.tlog", "failsafe.jsonl"):

@@ -12,11 +12,12 @@ import tomli_w
 
 from failsafe.link import sign
 from failsafe.mavlink import new_parser, parse_datagram
+from sitl.loopback import free_port
 
 from .conftest import CONFIG, ROOT
 
 sys.path.insert(0, str(ROOT / "bench"))
-from daemon import Vehicle, free_port  # noqa: E402  (the benchmark's vehicle stimulus)
+from daemon import Vehicle  # noqa: E402  (the benchmark's vehicle stimulus)
 
 KEY = bytes(range(32))
 WRONG = bytes(32)

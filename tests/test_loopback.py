@@ -18,7 +18,7 @@ from datetime import datetime
 import pytest
 
 from failsafe.flightlog import ctrl_rows
-from sitl.loopback import BIN, EventTail, Ports, Processes, failsafe_config, free_port, quiet_mavsdk, run_loopback, sitl_config
+from sitl.loopback import BIN, EventTail, Ports, Processes, failsafe_config, quiet_mavsdk, run_loopback, sitl_config
 from sitl.offline import run_offline
 from sitl.scenario import load_scenario
 
@@ -153,7 +153,7 @@ def test_no_false_alarm_in_ten_minutes_of_hover_and_aggressive_flight(tmp_path):
     sc = dataclasses.replace(
         sc, loopback=dataclasses.replace(sc.loopback, sitl={"wind": {"gust_sd_m_s": 1.5, "wind_ned_m_s": [2.0, 1.0, 0.0]}})
     )
-    ports = Ports(free_port(), free_port(), free_port(), free_port())
+    ports = Ports.fresh()
     procs = Processes()
     try:
         s_cfg = sitl_config(sc, ports, tmp_path)
@@ -182,7 +182,7 @@ def test_no_false_alarm_in_ten_minutes_of_hover_and_aggressive_flight(tmp_path):
 def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
     """Real time: the SITL process is frozen (SIGSTOP) for 0.5 s mid-landing."""
     sc = scenario("case_a")
-    ports = Ports(free_port(), free_port(), free_port(), free_port())
+    ports = Ports.fresh()
     procs = Processes()
     try:
         s_cfg = sitl_config(sc, ports, tmp_path)
