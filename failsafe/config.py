@@ -188,3 +188,17 @@ def read_toml(path: str | Path) -> dict:
 def load(cls: type[T], path: str | Path) -> T:
     """Load a TOML file into the frozen dataclass ``cls``."""
     return from_dict(cls, read_toml(path), str(path))
+
+
+def load_with_base_dir(cls: type[T], path: str | Path) -> T:
+    """Load ``cls`` from a TOML file whose relative paths are relative to the file.
+
+    ``cls`` has a ``base_dir`` field; it is set to the file's folder and may not be
+    written in the file itself.
+    """
+    path = Path(path)
+    data = read_toml(path)
+    if "base_dir" in data:
+        raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")
+    data["base_dir"] = str(path.resolve().parent)
+    return from_dict(cls, data, str(path))

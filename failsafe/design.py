@@ -37,6 +37,7 @@ from scipy.linalg import solve_discrete_are
 from scipy.signal import cont2discrete
 
 from failsafe.airframe import Airframe, Birotor
+from failsafe.controllers.base import arm_inertia
 
 STATE_NAMES = ("n_x", "n_y", "p_rad_s", "q_rad_s")
 
@@ -54,16 +55,15 @@ class Equilibrium:
 
 def arm_inertia_diag(airframe: Airframe, birotor: Birotor) -> tuple[float, float, float]:
     """The inertia about the arm frame's axes; the model needs them to be principal axes."""
-    ix, iy, iz = airframe.inertia_diag_kg_m2
-    cb, sb = math.cos(birotor.arm_angle_rad), math.sin(birotor.arm_angle_rad)
-    jxy = (iy - ix) * sb * cb
-    jx, jy = ix * cb * cb + iy * sb * sb, ix * sb * sb + iy * cb * cb
+    j, _ = arm_inertia(airframe, birotor)
+    jx, jxy, jy, jz = j[0], j[1], j[4], j[8]
     if abs(jxy) > 1e-6 * max(jx, jy):
+        ix, iy, _ = airframe.inertia_diag_kg_m2
         raise ValueError(
             f"airframe {airframe.name}: the arm at {math.degrees(birotor.arm_angle_rad):.0f} deg is not a principal axis "
             f"(Ix = {ix:g}, Iy = {iy:g} kg m^2); the reduced-attitude design needs Ix == Iy or an arm along x or y"
         )
-    return jx, jy, iz
+    return jx, jy, jz
 
 
 def equilibrium(airframe: Airframe, birotor: Birotor, thrust_n: float | None = None) -> Equilibrium:

@@ -329,7 +329,6 @@ class Plan:
         segments: list[Segment],
         *,
         max_acceleration_m_s2: float | None = None,
-        max_descent_rate_m_s: float | None = None,
         continuity_tol_m: float = 1e-6,
     ):
         if not segments:
@@ -351,10 +350,6 @@ class Plan:
             peak = max(s.peak_acceleration_m_s2() for s in self.segments)
             if peak > max_acceleration_m_s2:
                 raise PlanError("peak acceleration [m/s^2]", peak, max_acceleration_m_s2, "lengthen the segment durations")
-        if max_descent_rate_m_s is not None:
-            peak = max(s.peak_descent_rate_m_s() for s in self.segments)
-            if peak > max_descent_rate_m_s:
-                raise PlanError("peak descent rate [m/s]", peak, max_descent_rate_m_s, "lengthen the descent")
 
     @property
     def start_ned_m(self) -> Vec3:

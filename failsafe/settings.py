@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from failsafe.config import ConfigError, from_dict, read_toml, spec
+from failsafe.config import ConfigError, load_with_base_dir, spec
 from failsafe.controllers import REGISTRY
 
 
@@ -137,12 +137,7 @@ class FailsafeSettings:
 
 
 def load_settings(path: str | Path) -> FailsafeSettings:
-    path = Path(path)
-    data = read_toml(path)
-    if "base_dir" in data:
-        raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")
-    data["base_dir"] = str(path.resolve().parent)
-    s = from_dict(FailsafeSettings, data, str(path))
+    s = load_with_base_dir(FailsafeSettings, path)
     if s.planning.path == "semicircle" and not any(s.planning.via_direction_ned):
         raise ConfigError(
             str(path), "planning.via_direction_ned", s.planning.via_direction_ned, "a non-zero direction", "is zero"

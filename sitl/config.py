@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from failsafe.airframe import Airframe, load_airframe
-from failsafe.config import ConfigError, from_dict, read_toml, spec
+from failsafe.config import ConfigError, from_dict, load_with_base_dir, read_toml, spec
 from sitl.physics import GYROSCOPICS
 
 FAILURE_KINDS = ("motor_off", "propeller_loss")
@@ -232,12 +232,7 @@ class SitlConfig:
 
 
 def load_sitl_config(path: str | Path) -> SitlConfig:
-    path = Path(path)
-    data = read_toml(path)
-    if "base_dir" in data:
-        raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")
-    data["base_dir"] = str(path.resolve().parent)
-    cfg = from_dict(SitlConfig, data, str(path))
+    cfg = load_with_base_dir(SitlConfig, path)
     cfg.load_airframe()  # a bad airframe path or file is a config error now, not at takeoff
     return cfg
 

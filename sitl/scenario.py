@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from failsafe.airframe import Airframe, load_airframe
-from failsafe.config import ConfigError, from_dict, read_toml, spec
+from failsafe.config import ConfigError, load_with_base_dir, spec
 from failsafe.controllers import REGISTRY, load_gains
 from failsafe.planner import Arc, Hold, Line, Plan, Septic
 from sitl.physics import GYROSCOPICS
@@ -169,12 +169,7 @@ class Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    path = Path(path)
-    data = read_toml(path)
-    if "base_dir" in data:
-        raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")
-    data["base_dir"] = str(path.resolve().parent)
-    sc = from_dict(Scenario, data, str(path))
+    sc = load_with_base_dir(Scenario, path)
     if not math.isclose(sc.control_period_s / sc.physics_dt_s, round(sc.control_period_s / sc.physics_dt_s), abs_tol=1e-9):
         raise ConfigError(
             str(path),

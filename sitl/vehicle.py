@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from failsafe.record import RAD_S_TO_RPM
 from failsafe.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
 from sitl.autopilot import ACCEPTED, DENIED, UNSUPPORTED, Autopilot, Measurement, Result
 from sitl.config import SitlConfig
@@ -45,7 +46,6 @@ from sitl.physics import (
 )
 from sitl.touchdown import LANDED_MAX_TILT_DEG, LANDED_MAX_VERTICAL_SPEED_M_S, classify_touchdown, lowest_point_down_m
 
-RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
 EARTH_RADIUS_M = 6378137.0
 # Earth magnetic field in NED (gauss), roughly Zurich's; only for HIGHRES_IMU's magnetometer
 MAG_NED_GAUSS = (0.216, 0.008, 0.424)
