@@ -201,6 +201,7 @@ def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
             assert time.monotonic() - t0 < 30, tail.events
             time.sleep(0.05)
         time.sleep(1.0)
+        stopped_at = time.time()
         os.kill(sitl.pid, signal.SIGSTOP)
         time.sleep(0.5)
         os.kill(sitl.pid, signal.SIGCONT)
@@ -210,9 +211,13 @@ def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
         tail.poll()
     finally:
         procs.close()
-    # (a frozen in-air start may show a first, short stale spell at t = 0: skip it)
+
+    def wall(e):
+        return datetime.fromisoformat(e["ts"].replace("Z", "+00:00")).timestamp()
+
+    # the spell the SIGSTOP caused (a frozen in-air start may show a first, short one at t = 0)
     ev = tail.events
-    i = next(k for k, e in enumerate(ev) if e["event"] == "telemetry_stale" and e["sim_time_s"] >= 0.5)
+    i = next(k for k, e in enumerate(ev) if e["event"] == "telemetry_stale" and wall(e) >= stopped_at - 0.001)
     stale = ev[i]
     resumed = next(e for e in ev[i:] if e["event"] == "telemetry_resumed")
     assert stale["action"] == "safe descent thrust"
@@ -222,15 +227,13 @@ def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
     # the overrides sent while stale are the safe descent command: the running pair equal
     from failsafe.tlog import read_tlog
 
-    def wall(e):
-        return datetime.fromisoformat(e["ts"].replace("Z", "+00:00")).timestamp()
-
     t0, t1 = wall(stale), wall(resumed)
     ov = [
         m.controls
         for ts, m in read_tlog(tmp_path / "f.tlog")
-        if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and t0 - 0.01 <= ts / 1e6 <= t1
+        # event times are logged to the millisecond: keep clear of the two edges of the stale spell
+        if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and t0 + 0.002 <= ts / 1e6 <= t1 - 0.002
     ]
     assert len(ov) >= 10  # the stream went on at the control rate
     # case A flies motors 1 and 3 ('+' frame, motor 2 failed): equal speeds, the off pair at 0
-    assert all(c[1] == c[3] == 0.0 and c[0] == c[2] > 0.5 for c in ov[1:-1]), ov[:5]
+    assert all(c[1] == c[3] == 0.0 and c[0] == c[2] > 0.5 for c in ov), ov[:5]
