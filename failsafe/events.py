@@ -71,6 +71,8 @@ def gcs_text(event: str, fields: dict) -> tuple[int, str] | None:
         return SEVERITY_CRITICAL, f"Failsafe aborted: {f['reason']}"
     if event == "second_failure_out_of_scope":
         return SEVERITY_EMERGENCY, f"Failsafe: motor {f['motor']} of the flying pair failed, descending"
+    if event == "vehicle_config_warning":
+        return SEVERITY_WARNING, f"Failsafe: {f['text']}"
     if event == "telemetry_stale":
         return SEVERITY_CRITICAL, "Failsafe: telemetry lost, holding descent thrust"
     if event == "telemetry_resumed":

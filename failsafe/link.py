@@ -68,6 +68,14 @@ class Imu:
 
 
 @dataclass(frozen=True)
+class ParamValue:
+    """PARAM_VALUE: one autopilot parameter (as the float MAVLink carries it)."""
+
+    name: str
+    value: float
+
+
+@dataclass(frozen=True)
 class TimesyncReply:
     """A TIMESYNC answer (``tc1`` != 0): ``ts1`` is the stamp of the request it answers."""
 
@@ -102,6 +110,9 @@ def decode_common(msg):
         return Ack(int(msg.command), int(msg.result))
     if mid == d.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
         return AutopilotVersion(int(msg.flight_sw_version))
+    if mid == d.MAVLINK_MSG_ID_PARAM_VALUE:
+        raw = msg.param_id if isinstance(msg.param_id, (bytes, bytearray)) else str(msg.param_id).encode("ascii", "replace")
+        return ParamValue(raw.split(b"\0", 1)[0].decode("ascii", "replace"), _f(msg.param_value))
     if mid == d.MAVLINK_MSG_ID_TIMESYNC and int(msg.tc1) != 0:
         return TimesyncReply(int(msg.ts1))
     return None

@@ -162,6 +162,8 @@ class FailsafeMachine:
         self.touchdown_time_s: float | None = None
         self.ramp_from: tuple | None = None
         self.landed_since_s: float | None = None
+        self.contact_since_s: float | None = None
+        self.spin_peak_rad_s = 0.0  # highest |body z rate| since the descent began (touchdown.spin_stop_fraction)
         self.stale = False
         self.last_controls: tuple | None = None
         self.internals: Internals | None = None
@@ -216,6 +218,13 @@ class FailsafeMachine:
         if self.phase is Phase.MONITORING:
             if not self._flying():
                 return [Event("detection_ignored", {"motor": det.motor, "source": det.source, "reason": "vehicle not flying"})]
+            low = self.s.detection.model.min_height_m
+            if det.source == "model" and low > 0.0 and self.last_sample is not None:
+                height = self.s.planning.ground_down_m - self.last_sample.state.pos_ned_m[2]
+                if height < low:
+                    return [Event("detection_ignored", {
+                        "motor": det.motor, "source": det.source, "height_m": round(height, 3),
+                        "reason": f"{height:.2f} m above the ground, below detection.model.min_height_m {low} m (the ground's reaction is not in the model)"})]  # fmt: skip
             return self._engage(det, now_s)
         if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
             b = self.birotor
@@ -410,19 +419,33 @@ class FailsafeMachine:
             return []
         st = sample.state
         on_ground = self.status.landed_state == MAV_LANDED_STATE_ON_GROUND
-        near = st.pos_ned_m[2] >= lp.contact_down_m - 0.03 and abs(st.vel_ned_m_s[2]) < self.s.touchdown.landed_speed_m_s
+        td = self.s.touchdown
+        at_contact = st.pos_ned_m[2] >= lp.contact_down_m - 0.03
+        near = at_contact and abs(st.vel_ned_m_s[2]) < td.landed_speed_m_s
         if near:
             self.landed_since_s = self.landed_since_s if self.landed_since_s is not None else sample.time_s
         else:
             self.landed_since_s = None
-        settled = self.landed_since_s is not None and sample.time_s - self.landed_since_s >= self.s.touchdown.landed_hold_s
-        if on_ground or settled:
+        settled = self.landed_since_s is not None and sample.time_s - self.landed_since_s >= td.landed_hold_s
+        # the plan aims below contact: staying at contact height is standing on the ground, whatever the speed reads
+        self.contact_since_s = (self.contact_since_s if self.contact_since_s is not None else sample.time_s) if at_contact else None
+        stalled = td.contact_hold_s > 0.0 and self.contact_since_s is not None and sample.time_s - self.contact_since_s >= td.contact_hold_s
+        spin = abs(st.omega_frd_rad_s[2])
+        self.spin_peak_rad_s = max(self.spin_peak_rad_s, spin)
+        # only with the running pair still near its hover speed: in the air the spin follows the rotors' drag torque
+        # (~w^2), so the spin also sags when the loop cuts the thrust; on the ground friction stops it under full thrust
+        pushing = self.last_controls is not None and (
+            max(self.last_controls) * self.airframe.motor_speed_max_rad_s >= 0.9 * self.airframe.hover_motor_speed_birotor_rad_s)
+        spin_stopped = (td.spin_stop_fraction > 0.0 and pushing and st.pos_ned_m[2] >= lp.contact_down_m - td.spin_stop_height_m
+                        and spin < td.spin_stop_fraction * self.spin_peak_rad_s)  # fmt: skip
+        if on_ground or settled or stalled or spin_stopped:
             self.phase = Phase.TOUCHDOWN
             self.touchdown_time_s = sample.time_s
             self.ramp_from = self.last_controls
             return [Event("touchdown", {"time_s": sample.time_s, "pos_ned_m": [round(v, 3) for v in st.pos_ned_m],
                                         "vertical_speed_m_s": round(st.vel_ned_m_s[2], 3),
-                                        "by": "landed_state" if on_ground else "position"})]  # fmt: skip
+                                        "by": "landed_state" if on_ground else "position" if settled else "contact_height" if stalled else "spin_stopped",
+                                        "spin_rad_s": round(spin, 2), "spin_peak_rad_s": round(self.spin_peak_rad_s, 2)})]  # fmt: skip
         return []
 
     def _ramp(self, sample: Sample):

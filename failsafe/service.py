@@ -31,6 +31,7 @@ from failsafe.link import (
     Codec,
     Imu,
     Landed,
+    ParamValue,
     SampleClose,
     Status,
     Text,
@@ -218,7 +219,7 @@ class FailsafeService:
         self._stop_fast_path("daemon stopping")
         self._act(self.machine.shutdown(reason))
         self.adapter.close()
-        self.log("stopped", counters=dict(self.counters), dropped=dict(self.assembler.dropped))
+        self.log("stopped", counters={**self.counters, **getattr(self.adapter, "counters", {})}, dropped=dict(self.assembler.dropped))
         if self.transport is not None:
             self.transport.close()
         if self.tlog is not None:
@@ -390,6 +391,8 @@ class FailsafeService:
             self._act(self.machine.on_ack(obj.command, obj.result, now))
         elif isinstance(obj, AutopilotVersion):
             self._judge_autopilot(obj)
+        elif isinstance(obj, ParamValue):
+            self._act([Event(name, fields) for name, fields in self.adapter.on_param(obj.name, obj.value)])
         elif isinstance(obj, TimesyncReply):
             self.link_delay.reply(obj.ts1, now)
 

@@ -6,6 +6,7 @@ where each comes from.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +58,9 @@ class ModelDetectionSettings:
     min_thrust_fraction: float = spec(ge=0.0, le=2.0, default=0.3)
     command_delay_s: float = spec(ge=-0.1, le=0.5, unit="s", default=0.0)
     max_sample_gap_s: float = spec(gt=0.0, le=1.0, unit="s", default=0.05)
+    # below this height above the ground (planning.ground_down_m) a model detection is ignored: the ground's
+    # reaction on the gear at lift-off and touchdown is not in the model (0: judged at any height)
+    min_height_m: float = spec(ge=0.0, le=100.0, unit="m", default=0.0)
 
 
 @dataclass(frozen=True)
@@ -144,6 +148,14 @@ class TouchdownSettings:
     landed_speed_m_s: float = spec(gt=0.0, le=1.0, unit="m/s")
     landed_hold_s: float = spec(ge=0.0, le=5.0, unit="s")
     ramp_s: float = spec(ge=0.0, le=10.0, unit="s")
+    # at contact height this long, whatever the measured vertical speed, is a touchdown too (0: off): for an
+    # estimator whose vertical speed is unreliable on the ground (PX4's EKF2 after the spin)
+    contact_hold_s: float = spec(default=0.0, ge=0.0, le=5.0, unit="s")
+    # the spin stopping near the ground is a touchdown too (0: off): ground friction brakes the birotor's spin
+    # within ~0.2 s, and without the spin the pair has no roll/pitch authority left; below spin_stop_fraction
+    # of the highest spin rate seen since the descent began, within spin_stop_height_m of contact height
+    spin_stop_fraction: float = spec(default=0.0, ge=0.0, lt=1.0)
+    spin_stop_height_m: float = spec(default=0.3, gt=0.0, le=2.0, unit="m")
 
 
 @dataclass(frozen=True)
@@ -167,6 +179,13 @@ class Px4DdsSettings:
     thr_mdl_fac: float = spec(ge=0.0, le=1.0)  # the vehicle's THR_MDL_FAC
     offboard_rate_hz: float = spec(gt=2.0, le=1000.0, unit="Hz")
     loopback_only: bool = spec()  # Cyclone on lo with unicast discovery of 127.0.0.1 (agent on the companion)
+    # the attitude the birotor loop flies on while engaged: PX4's own (ATTITUDE_QUATERNION), or its HIGHRES_IMU
+    # gyros integrated from PX4's attitude at the engagement (failsafe/gyro_attitude.py)
+    engaged_attitude: str = spec(default="autopilot", choices=("autopilot", "gyro"))
+    gyro_max_gap_s: float = spec(default=0.05, gt=0.0, le=0.5, unit="s")  # a longer HIGHRES_IMU gap ends the gyro attitude
+    # EKF2_DELAY_MAX check at start: the birotor's spin rate times PX4's delay horizon above this phase is warned about
+    spin_rate_rad_s: float = spec(default=9.0, gt=0.0, le=100.0, unit="rad/s")
+    max_predictor_phase_rad: float = spec(default=1.0, gt=0.0, le=math.pi, unit="rad")
 
 
 @dataclass(frozen=True)

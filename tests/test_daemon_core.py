@@ -511,3 +511,92 @@ def test_there_is_always_a_plan(pos, vel):
     m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
     names = [a.name for a in m._make_plan(sample(0.0, pos=pos, vel=vel)) if isinstance(a, Event)]
     assert names[-1] == "planned" and "plan_fallback" not in names
+
+
+# ---- touchdown on an estimator that misreads the ground, and the model detector near the ground ----------
+
+PX4_DDS_SETTINGS = load_settings(CONFIG / "px4" / "failsafe_px4_dds.toml")
+
+
+def _descending_px4_machine():
+    """Engaged on the PX4-DDS settings (touchdown.contact_hold_s, spin_stop_fraction on), past the descent start."""
+    m = FailsafeMachine(PX4_DDS_SETTINGS, AIRFRAME, GAINS)
+    m.on_status(True, 3, 2, 0.0)
+    m.on_sample(sample(10.0), 0.0)
+    m.on_detection(detection(2), 0.0)
+    m.on_status(True, 6, None, 0.1)
+    m.on_sample(sample(10.01), 0.1)  # plans
+    return m, 10.01 + m.landing.descent_start_s + 0.1
+
+
+def _touchdowns(acts):
+    return [a for a in acts if isinstance(a, Event) and a.name == "touchdown"]
+
+
+def test_the_spin_stopping_near_the_ground_under_thrust_is_a_touchdown():
+    m, t = _descending_px4_machine()
+    low = m.landing.contact_down_m - 0.1  # 10 cm above contact: inside spin_stop_height_m
+    for k in range(20):
+        assert not _touchdowns(m.on_sample(sample(t + 0.01 * k, pos=(0, 0, low), vel=(0, 0, 0.3), omega=(0, 0, 8.0)), 0.2))
+    m.last_controls = (0.0, 0.0, 0.95, 0.95)  # the pair pushing near its hover speed (0.91 of w_max)
+    (td,) = _touchdowns(m.on_sample(sample(t + 0.2, pos=(0, 0, low), vel=(0, 0, 0.3), omega=(0, 0, 3.0)), 0.3))
+    assert td.fields["by"] == "spin_stopped" and td.fields["spin_peak_rad_s"] == 8.0 and m.phase is Phase.TOUCHDOWN
+
+
+@pytest.mark.parametrize(
+    ("height_above_contact_m", "controls", "why"),
+    [(0.1, (0.0, 0.0, 0.5, 0.5), "thrust cut in the air: the spin follows the rotors' drag torque"),
+     (1.0, (0.0, 0.0, 0.95, 0.95), "1 m up: above spin_stop_height_m")],
+)  # fmt: skip
+def test_a_spin_that_sags_with_the_thrust_or_high_up_is_not_a_touchdown(height_above_contact_m, controls, why):
+    m, t = _descending_px4_machine()
+    z = m.landing.contact_down_m - height_above_contact_m
+    for k in range(20):
+        m.on_sample(sample(t + 0.01 * k, pos=(0, 0, z), vel=(0, 0, 0.3), omega=(0, 0, 8.0)), 0.2)
+    m.last_controls = controls
+    assert not _touchdowns(m.on_sample(sample(t + 0.2, pos=(0, 0, z), vel=(0, 0, 0.3), omega=(0, 0, 3.0)), 0.3)), why
+    assert m.phase is Phase.LANDING
+
+
+@pytest.mark.parametrize(("settings", "lands"), [(PX4_DDS_SETTINGS, True), (SETTINGS, False)])
+def test_standing_at_contact_height_with_a_noisy_vertical_speed_is_a_touchdown_where_configured(settings, lands):
+    """EKF2's vertical speed on the ground after the spin read 0.3-0.9 m/s (measured): the speed check never
+    holds, but contact height held for touchdown.contact_hold_s (0.2 s in the PX4-DDS config) does."""
+    m = FailsafeMachine(settings, AIRFRAME, GAINS)
+    m.on_status(True, 3, 2, 0.0)
+    m.on_sample(sample(10.0), 0.0)
+    m.on_detection(detection(2), 0.0)
+    m.on_status(True, 6, None, 0.1)
+    m.on_sample(sample(10.01), 0.1)
+    t = 10.01 + m.landing.descent_start_s + 0.1
+    found = []
+    for k in range(40):
+        vd = 0.6 if k % 2 else -0.4
+        found += _touchdowns(m.on_sample(sample(t + 0.01 * k, pos=(0, 0, m.landing.contact_down_m), vel=(0, 0, vd), omega=(0, 0, 8.0)), 0.2))
+    assert bool(found) is lands
+    if lands:
+        assert found[0].fields["by"] == "contact_height" and found[0].fields["time_s"] == pytest.approx(t + 0.2, abs=0.011)
+
+
+def _model_detection(motor=4, t=10.0):
+    from failsafe.detector import Detection
+
+    return Detection(motor, "unknown", "model", t, {"lost_thrust_fraction": 0.37})
+
+
+@pytest.mark.parametrize(("down_m", "engages"), [(-0.035, False), (-2.0, True)])
+def test_a_model_detection_below_min_height_is_ignored_and_judged_again_higher_up(down_m, engages):
+    """A false 'motor 4' from the model detector at 0.13 m in one PX4 take-off of six (the gear's ground
+    reaction is not in the model): below detection.model.min_height_m (0.5 m) it is ignored, by name."""
+    m = FailsafeMachine(PX4_DDS_SETTINGS, AIRFRAME, GAINS)
+    m.on_status(True, 3, 2, 0.0)  # armed and in the air
+    m.on_sample(sample(10.0, pos=(0.0, 0.0, down_m)), 0.0)
+    acts = m.on_detection(_model_detection(), 0.0)
+    if engages:
+        assert m.phase is Phase.ENGAGING
+    else:
+        (ev,) = acts
+        assert ev.name == "detection_ignored" and "min_height_m" in ev.fields["reason"] and ev.fields["height_m"] == pytest.approx(0.125)
+        assert m.phase is Phase.MONITORING
+        esc = m.on_detection(detection(4), 0.0)  # ESC evidence is not the model's: acted on at any height
+        assert m.phase is Phase.ENGAGING and kinds(esc)[0] == "Event"

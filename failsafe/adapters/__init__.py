@@ -78,6 +78,11 @@ class Adapter(ABC):
     def on_event(self, name: str, fields: dict) -> None:  # noqa: B027
         return None
 
+    def on_param(self, name: str, value: float) -> list[tuple[str, dict]]:
+        """(event name, fields) to log and tell the GCS for a PARAM_VALUE the adapter asked for (a vehicle
+        setting that would defeat the landing); none by default."""
+        return []
+
     @abstractmethod
     def refuses(self, autopilot: int, flight_sw_version: int) -> str | None:
         """Why this vehicle cannot take the daemon's commands through this adapter, or None."""

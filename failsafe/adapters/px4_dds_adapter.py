@@ -24,6 +24,12 @@ stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX
   (a 0.0 would be the armed idle output);
 * ``OffboardControlMode{direct_actuator}`` streams from :meth:`start` (daemon start) at
   ``px4_dds.offboard_rate_hz`` (> 2 Hz), so PX4 may enter OFFBOARD at once when a failure comes;
+* the attitude while engaged (``px4_dds.engaged_attitude = "gyro"``): PX4's HIGHRES_IMU gyros integrated
+  from PX4's own attitude at the engagement (:mod:`failsafe.gyro_attitude`), in place of ATTITUDE_QUATERNION's
+  quaternion (its rates are kept).  Measured on PX4 v1.16.1: EKF2 under-estimates the tilt by up to 20 deg
+  within 8 s of the birotor's spin, and every landing on it crashed on tilt; the integrated gyros stayed
+  within 4.4 deg of the truth (README, "PX4 v1.16").  Before the engagement every ATTITUDE_QUATERNION
+  re-seeds the integration; a HIGHRES_IMU gap over ``px4_dds.gyro_max_gap_s`` ends it (PX4's attitude again);
 * releasing: ActuatorMotors stop; the OffboardControlMode heartbeat goes on (PX4 would otherwise refuse
   a later OFFBOARD), so the release also asks PX4 for HOLD (AUTO.LOITER) over MAVLink.
 """
@@ -31,11 +37,15 @@ stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX
 from __future__ import annotations
 
 import math
+from collections import Counter
+from dataclasses import replace
 
+from failsafe import gyro_attitude
 from failsafe.adapters import Adapter
 from failsafe.adapters.px4_mavlink import decode_px4
 from failsafe.link import Imu, SampleClose
 from failsafe.mavlink import dialect as d
+from failsafe.telemetry import Attitude
 
 PX4_MAIN_MODE_OFFBOARD = 6
 PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3  # px4_custom_mode.h
@@ -64,6 +74,8 @@ class Px4DdsAdapter(Adapter):
         self.transport = None
         self.off_motors: frozenset[int] = frozenset()  # 1-based motors sent as NaN while engaged
         self.sent = 0
+        self.gyro: gyro_attitude.GyroAttitude | None = None  # the gyro-integrated attitude (engaged_attitude = "gyro")
+        self.counters: Counter[str] = Counter()
 
     # ---- lifecycle (the service calls these) --------------------------------------------------
     def start(self) -> None:
@@ -88,6 +100,42 @@ class Px4DdsAdapter(Adapter):
     def on_event(self, name: str, fields: dict) -> None:
         if name == "engaging":
             self.off_motors = frozenset(int(m) for m in fields.get("off_motors", ()))
+        elif name in ("done", "aborted"):
+            self.off_motors = frozenset()
+
+    @property
+    def engaged(self) -> bool:
+        return bool(self.off_motors)
+
+    def _attitude(self, att: Attitude) -> Attitude:
+        """PX4's attitude, or while engaged the gyro-integrated one at its stamp (module docstring)."""
+        if self.cfg.engaged_attitude != "gyro":
+            return att
+        try:
+            if not self.engaged:
+                self.gyro = gyro_attitude.seed(att.time_s, att.quat_wxyz, att.omega_frd_rad_s)
+                return att
+            if self.gyro is None:
+                self.counters["gyro_attitude_unavailable"] += 1
+                return att
+            q = gyro_attitude.at(self.gyro, att.time_s)
+        except gyro_attitude.GyroAttitudeError:  # corrupt telemetry: the assembler judges (and drops) the sample itself
+            self.counters["gyro_attitude_bad_input"] += 1
+            return att
+        self.counters["gyro_attitude_used"] += 1
+        return replace(att, quat_wxyz=q)
+
+    def _gyro(self, imu: Imu) -> None:
+        if self.cfg.engaged_attitude != "gyro" or self.gyro is None:
+            return
+        try:
+            nxt = gyro_attitude.propagate(self.gyro, imu.time_s, imu.gyro_frd_rad_s, max_gap_s=self.cfg.gyro_max_gap_s)
+        except gyro_attitude.GyroAttitudeError:  # a corrupt IMU sample is skipped; the next one covers its interval
+            self.counters["gyro_attitude_bad_input"] += 1
+            return
+        if nxt is None:
+            self.counters["gyro_attitude_gap_ended"] += 1  # PX4's attitude again (re-seeded only before an engagement)
+        self.gyro = nxt
 
     # ---- the interface ---------------------------------------------------------------------------
     @staticmethod
@@ -98,8 +146,12 @@ class Px4DdsAdapter(Adapter):
         obj = decode_px4(msg)
         if isinstance(obj, SampleClose):
             # PX4 stamps HIGHRES_IMU, ATTITUDE_QUATERNION and LOCAL_POSITION_NED from different topics:
-            # the IMU closes no sample here, it feeds the model detector
-            return [Imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2)]
+            # the IMU closes no sample here, it feeds the model detector (and the engaged attitude)
+            imu = Imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2)
+            self._gyro(imu)
+            return [imu]
+        if isinstance(obj, Attitude):
+            return [self._attitude(obj)]
         return [] if obj is None else [obj]
 
     def stream_requests(self, codec) -> list[bytes]:
@@ -111,7 +163,23 @@ class Px4DdsAdapter(Adapter):
         for msg_id in (d.MAVLINK_MSG_ID_HEARTBEAT, d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, d.MAVLINK_MSG_ID_ESC_INFO):
             frames.append(codec.command(d.MAV_CMD_REQUEST_MESSAGE, float(msg_id)))
         frames.append(codec.request_message(d.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+        frames.append(codec.param_request("EKF2_DELAY_MAX"))  # judged in on_param
         return frames
+
+    def on_param(self, name: str, value: float) -> list[tuple[str, dict]]:
+        """EKF2_DELAY_MAX (ms): EKF2's output predictor turns its attitude correction by the body rate times
+        this horizon; past ~pi/2 it corrects the wrong way and the published attitude, velocity and position
+        diverge (PX4 PR #28751; measured here: the SITL's 200 ms in the 8-9 rad/s spin crashed every landing)."""
+        if name != "EKF2_DELAY_MAX" or not math.isfinite(value):
+            return []
+        c = self.cfg
+        phase = c.spin_rate_rad_s * value * 1e-3
+        if phase <= c.max_predictor_phase_rad:
+            return [("vehicle_config_checked", {"param": name, "value_ms": value, "phase_rad": round(phase, 3)})]
+        most = c.max_predictor_phase_rad / c.spin_rate_rad_s * 1e3
+        return [("vehicle_config_warning", {
+            "param": name, "value_ms": value, "phase_rad": round(phase, 3), "allowed_ms": round(most, 1),
+            "text": f"EKF2_DELAY_MAX {value:.0f} ms too long for a {c.spin_rate_rad_s:g} rad/s spin: set <= {most:.0f} ms"})]  # fmt: skip
 
     def motor_values(self, controls) -> list[float]:
         """ActuatorMotors values for the core's controls (fractions of full rotor speed), NaN = stopped."""
@@ -139,6 +207,7 @@ class Px4DdsAdapter(Adapter):
 
     def release(self, codec) -> list[bytes]:
         self.off_motors = frozenset()
+        self.gyro = None
         return [codec.command(d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER)]
 
     def refuses(self, autopilot: int, flight_sw_version: int) -> str | None:
