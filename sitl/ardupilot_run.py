@@ -614,9 +614,18 @@ def _sim_at(rows: list, mono_ns: int) -> float | None:
 
 def landing_accepted(out: dict, motor: int) -> bool:
     """Issues 9 and 13's landing acceptance: the failed motor named, a touchdown at <= 0.5 m/s,
-    <= 0.5 m from the site and <= 30 deg of tilt (the ArduPilot and the PX4 runners)."""
+    <= 0.5 m from the site and <= 30 deg of tilt, and the vehicle still upright (<= 30 deg) at rest
+    after the daemon is done: a birotor that touches down well and then hops on and flips is a crash
+    (the ArduPilot and the PX4 runners)."""
     return bool(out["touchdown_speed_m_s"] <= 0.5 and out["touchdown_distance_m"] <= 0.5 and out["touchdown_tilt_deg"] <= 30.0
-                and out["detected_motor"] == motor)  # fmt: skip
+                and out["detected_motor"] == motor and out["rest_tilt_deg"] <= 30.0)  # fmt: skip
+
+
+def rest_tilt_deg(status: dict) -> float:
+    """The physics' tilt (deg) from a simulator status (its ``quat_wxyz``)."""
+    from failsafe.rotation import tilt_deg
+
+    return float(tilt_deg(status["quat_wxyz"]))
 
 
 def fly_failure(
@@ -734,8 +743,10 @@ def fly_failure(
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
         conf = daemon.first("offboard_confirmed")
         out["engage_confirmed_ms"] = None if conf is None else conf[1].get("engage_time_ms")
-        later = sitl.truth()["touchdowns"][n_td + 1 :]
-        out["bounces"] = len(later)
+        time.sleep(1.0)  # at rest: the daemon is done, the motors are stopped
+        st = sitl.truth()
+        out["bounces"] = len(st["touchdowns"][n_td + 1 :])
+        out["rest_tilt_deg"] = rest_tilt_deg(st)
         out["ok"] = landing_accepted(out, motor)
         log(f"touchdown {out['touchdown_speed_m_s']:.2f} m/s, tilt {out['touchdown_tilt_deg']:.1f} deg, "
             f"{out['touchdown_distance_m']:.2f} m from the site ({td['outcome']}); daemon done={out['daemon_done']}")  # fmt: skip

@@ -47,6 +47,13 @@ PX4_PARAMS: dict[str, float] = {
     "THR_MDL_FAC": 1.0,
     "MPC_THR_HOVER": 0.41,
     "COM_RC_IN_MODE": 4,
+    # EKF2's delay horizon (ms).  Its output predictor corrects the published attitude (and velocity, position)
+    # in the body frame at the delayed horizon and applies that in today's body frame: at a body rate w the
+    # correction is turned by w x EKF2_DELAY_MAX and pushes the wrong way past pi/2 (PX4 PR #28751).  The SITL
+    # default, 200 ms, is past pi/2 in the birotor's 8-9 rad/s spin: vehicle_attitude drifted 20-60 deg from
+    # the truth within 8-10 s and every landing crashed (measured); 30 ms covers this SITL's sensor delays
+    # (EKF2_GPS_DELAY 10 ms, the simulator's GPS has none) and leaves 0.27 rad at 9 rad/s
+    "EKF2_DELAY_MAX": 30,
 }  # fmt: skip
 AIRFRAME_AUTOSTART = 10016  # etc/init.d-posix/airframes/10016_none_iris: simulator_mavlink, quad-X, no model launched
 
@@ -452,12 +459,18 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
         conf = daemon.first("offboard_confirmed")
         out["offboard_confirmed"] = None if conf is None else conf[1]
-        out["bounces"] = len(px4.sim_request({"cmd": "status"})["touchdowns"][n_td + 1 :])
-        from sitl.ardupilot_run import landing_accepted
+        vc = daemon.first("vehicle_config_warning") or daemon.first("vehicle_config_checked")
+        out["vehicle_config"] = None if vc is None else vc[1]  # the daemon's EKF2_DELAY_MAX check
+        from sitl.ardupilot_run import landing_accepted, rest_tilt_deg
+
+        st = _sim_wait(px4, 1.0)  # at rest: the daemon is done, the motors are stopped
+        out["bounces"] = len(st["touchdowns"][n_td + 1 :])
+        out["rest_tilt_deg"] = rest_tilt_deg(st)
 
         out["ok"] = landing_accepted(out, motor)
         log(f"touchdown {out['touchdown_speed_m_s']:.2f} m/s, tilt {out['touchdown_tilt_deg']:.1f} deg, "
-            f"{out['touchdown_distance_m']:.2f} m from the site ({td['outcome']}); daemon done={out['daemon_done']}")  # fmt: skip
+            f"{out['touchdown_distance_m']:.2f} m from the site ({td['outcome']}), {out['bounces']} bounces, "
+            f"{out['rest_tilt_deg']:.0f} deg at rest; daemon done={out['daemon_done']}")  # fmt: skip
         return out
     finally:
         daemon.stop()

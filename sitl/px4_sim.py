@@ -286,7 +286,7 @@ class _Io:
         # (monotonic_ns at receipt, sim time_usec, motor controls in airframe order) of the last n HIL_ACTUATOR_CONTROLS
         self.controls: deque = deque(maxlen=n)
         self.received = 0
-        # (sim time s, pos_ned_m, tilt deg) of every 5th step (50 Hz at 250 Hz sensors): the ground truth
+        # (sim time s, pos_ned_m, tilt deg, quaternion wxyz) of every 5th step (50 Hz at 250 Hz sensors): the ground truth
         self.truth: deque = deque(maxlen=n)
         # real-time pacing (control port "pace"): each step also waits for its sensor period of wall time,
         # as a real vehicle runs, for a real-time companion (the failsafe daemon) beside PX4
@@ -328,7 +328,12 @@ def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
         since = req.get("since_sim_s", 0.0)
         if not isinstance(since, (int, float)):
             return {"error": f"since_sim_s = {since!r} (allowed: a number)"}
-        return {"rows": [list(r) for r in io.truth if r[0] >= since][:1000]}  # < 64 kB: one datagram
+        quat = req.get("quat", False)
+        if not isinstance(quat, bool):
+            return {"error": f"quat = {quat!r} (allowed: true or false)"}
+        if quat:  # with the attitude quaternion: half as many rows fit in one datagram
+            return {"rows": [list(r) for r in io.truth if r[0] >= since][:500]}  # < 64 kB: one datagram
+        return {"rows": [list(r[:3]) for r in io.truth if r[0] >= since][:1000]}
     return {"error": f"cmd = {cmd!r} (allowed: status, motor, wind, pace, controls_log, truth_log)"}
 
 
@@ -461,7 +466,8 @@ def serve(
             if core.step_index % 5 == 0:
                 x = core.x
                 pos = [round(float(v), 4) for v in x[X_POS : X_POS + 3]]
-                io.truth.append((round(core.t_s, 3), pos, round(tilt_deg(x[X_QUAT : X_QUAT + 4]), 2)))
+                quat = [round(float(v), 5) for v in x[X_QUAT : X_QUAT + 4]]
+                io.truth.append((round(core.t_s, 3), pos, round(tilt_deg(x[X_QUAT : X_QUAT + 4]), 2), quat))
             # wait for PX4's outputs of this step (lockstep), or pace in real time until its first outputs
             before = io.received
             deadline = time.monotonic() + timeout_s if got_first else None

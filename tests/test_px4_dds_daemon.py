@@ -32,24 +32,35 @@ def px4():
         yield p
 
 
-def test_daemon_px4_dds_engages_over_dds_after_a_motor_failure_in_our_physics(px4, mavsdk_system):
+@pytest.fixture(scope="module")
+def companion_port(px4):
+    """The daemon's own PX4 MAVLink instance (as TELEM2 on a vehicle), and the simulator in real time (the daemon is)."""
+    port = free_udp_port()
+    add_companion_link(px4, port)
+    px4.sim_request({"cmd": "pace", "realtime": True})
+    return port
+
+
+@pytest.mark.parametrize("motor", [1, 4])  # one of each spin direction (motors 1+2 off: pair 3-4 flies; 4+3 off: 1-2)
+def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_system, companion_port, motor):
     """The daemon monitors from before takeoff on its own PX4 MAVLink instance (``mavlink start -m onboard``) and
-    DDS; MAVSDK takes off to 5 m; motor 1 stops in our physics; the daemon detects it (model detector:
+    DDS; MAVSDK takes off to 5 m; the motor stops in our physics; the daemon detects it (model detector:
     HIGHRES_IMU + ACTUATOR_OUTPUT_STATUS), switches PX4 to OFFBOARD over MAVLink and flies the birotor over DDS
-    ActuatorMotors.  The simulator runs in real time (the daemon does).
+    ActuatorMotors to the ground.
 
     Asserted: detection, the OFFBOARD switch, PX4 applying the daemon's ActuatorMotors (NaN on both stopped
-    motors, seen in HIL_ACTUATOR_CONTROLS).  The landing acceptance (<= 0.5 m/s, <= 0.5 m, <= 30 deg) is not met
-    on PX4 yet (README, "PX4 v1.16": EKF2's attitude drifts from the truth in the birotor's 8-9 rad/s spin): the
-    test reports the outcome and xfails on it rather than pass a crash."""
+    motors, seen in HIL_ACTUATOR_CONTROLS), the daemon's EKF2_DELAY_MAX check passed (PX4_PARAMS: 30 ms; the
+    SITL default 200 ms crashed every landing, README "PX4 v1.16"), and the landing acceptance: <= 0.5 m/s,
+    <= 0.5 m from the site, <= 30 deg at touchdown and upright at rest, all from the physics."""
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     tel, act = TelemetryAsync(mavsdk_system), ActionAsync(mavsdk_system)
+
     async def takeoff(alt_m):
         await _first(tel.subscribe_health, lambda h: h.is_armable and h.is_global_position_ok and h.is_home_position_ok, 90)
         await act.set_takeoff_altitude(alt_m)
-        for attempt in range(40):  # "Arming denied" for a few seconds after boot: retry
+        for attempt in range(40):  # "Arming denied" for a few seconds after boot or a landing: retry
             try:
                 await act.arm()
                 break
@@ -59,16 +70,13 @@ def test_daemon_px4_dds_engages_over_dds_after_a_motor_failure_in_our_physics(px
                 await asyncio.sleep(0.5)
         await act.takeoff()
 
-    port = free_udp_port()
-    add_companion_link(px4, port)
-    px4.sim_request({"cmd": "pace", "realtime": True})
-    r = fly_dds_failure(px4, lambda _name, alt_m: asyncio.run(takeoff(alt_m)), port, 1)
+    r = fly_dds_failure(px4, lambda _name, alt_m: asyncio.run(takeoff(alt_m)), companion_port, motor)
     print("PX4 DDS daemon flight:", json.dumps(r))
-    assert r["detected_motor"] == 1, r
+    assert r["detected_motor"] == motor, r
     assert r["detection_latency_sim_ms"] < 100.0, r
     assert r["offboard_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
     assert r["applied_after_detection_sim_ms"] is not None and r["applied_after_detection_sim_ms"] < 60.0, r
     assert r["daemon_aborted"] is None, r
-    if not r["ok"]:
-        pytest.xfail(f"landing acceptance not met on PX4: {r['touchdown_speed_m_s']:.2f} m/s, {r['touchdown_tilt_deg']:.0f} deg, "
-                     f"{r['touchdown_distance_m']:.2f} m ({r['touchdown_outcome']})")  # fmt: skip
+    assert r["vehicle_config"] is not None and r["vehicle_config"]["event"] == "vehicle_config_checked", r["vehicle_config"]
+    assert r["ok"], (f"landing acceptance not met on PX4: {r['touchdown_speed_m_s']:.2f} m/s, {r['touchdown_tilt_deg']:.0f} deg, "
+                     f"{r['touchdown_distance_m']:.2f} m ({r['touchdown_outcome']}), {r['rest_tilt_deg']:.0f} deg at rest")  # fmt: skip
