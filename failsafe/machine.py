@@ -182,6 +182,15 @@ class FailsafeMachine:
         speeds[self.birotor.minus_motor - 1] = w
         return self._fractions(speeds)
 
+    def height_below_model_min_m(self) -> float | None:
+        """The height above the ground (planning.ground_down_m) while it is below detection.model.min_height_m,
+        else None: the model detector's evidence is not judged down there (the gear's ground reaction)."""
+        low = self.s.detection.model.min_height_m
+        if low <= 0.0 or self.last_sample is None:
+            return None
+        height = self.s.planning.ground_down_m - self.last_sample.state.pos_ned_m[2]
+        return height if height < low else None
+
     def _flying(self) -> bool:
         if self.status.landed_state == MAV_LANDED_STATE_IN_AIR:
             return True
@@ -218,13 +227,12 @@ class FailsafeMachine:
         if self.phase is Phase.MONITORING:
             if not self._flying():
                 return [Event("detection_ignored", {"motor": det.motor, "source": det.source, "reason": "vehicle not flying"})]
-            low = self.s.detection.model.min_height_m
-            if det.source == "model" and low > 0.0 and self.last_sample is not None:
-                height = self.s.planning.ground_down_m - self.last_sample.state.pos_ned_m[2]
-                if height < low:
-                    return [Event("detection_ignored", {
-                        "motor": det.motor, "source": det.source, "height_m": round(height, 3),
-                        "reason": f"{height:.2f} m above the ground, below detection.model.min_height_m {low} m (the ground's reaction is not in the model)"})]  # fmt: skip
+            height = self.height_below_model_min_m()
+            if det.source == "model" and height is not None:
+                return [Event("detection_ignored", {
+                    "motor": det.motor, "source": det.source, "height_m": round(height, 3),
+                    "reason": f"{height:.2f} m above the ground, below detection.model.min_height_m "
+                              f"{self.s.detection.model.min_height_m} m (the ground's reaction is not in the model)"})]  # fmt: skip
             return self._engage(det, now_s)
         if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
             b = self.birotor

@@ -138,6 +138,12 @@ class ModelDetector:
         self.reported.discard(motor)
         self.cusum = [0.0] * 4
 
+    def clear_evidence(self) -> None:
+        """Drop the residual baseline and the CUSUMs (near the ground: the gear's reaction, not in the model,
+        would otherwise be learned as the baseline and read as a lost motor at lift-off)."""
+        self.baseline = [0.0] * 4
+        self.cusum = [0.0] * 4
+
     # ---- inputs -----------------------------------------------------------------
 
     def on_outputs(self, time_s: float, fractions) -> bool:
@@ -286,10 +292,15 @@ class FusedDetector:
             self.model.on_outputs(m.time_s, fr)
         return ok
 
-    def on_imu(self, time_s, gyro_frd_rad_s, specific_force_frd_m_s2) -> list[Detection]:
+    def on_imu(self, time_s, gyro_frd_rad_s, specific_force_frd_m_s2, *, judge: bool = True) -> list[Detection]:
+        """``judge`` False (near the ground): the sample keeps the model's timeline, its evidence is dropped."""
         if self.model is None:
             return []
-        return self._take(self.model.on_imu(time_s, gyro_frd_rad_s, specific_force_frd_m_s2))
+        found = self.model.on_imu(time_s, gyro_frd_rad_s, specific_force_frd_m_s2)
+        if not judge:
+            self.model.clear_evidence()
+            return []
+        return self._take(found)
 
     def on_esc_info(self, m) -> list[Detection]:
         return self._take(self.esc.on_esc_info(m))

@@ -348,14 +348,16 @@ class FailsafeService:
                 # every landing); once engaged, a second failure is the ESC evidence's to report.
                 # Judged before the sample closes, so a failure this IMU shows is answered by this
                 # sample's override (in lockstep the vehicle may otherwise tick on first: 30 ms, not 20)
-                for det in self.detector.on_imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2):
+                for det in self.detector.on_imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2,
+                                                judge=self.machine.height_below_model_min_m() is None):  # fmt: skip
                     self._on_detection(det, now)
             a = self.assembler.attitude
             if a is not None and abs(a.time_s - obj.time_s) < 1e-6:
                 self._maybe_sample(now, obj.time_usec)
         elif isinstance(obj, Imu):  # an IMU that closes no sample (ArduPilot's RAW_IMU): the model detector only
             if self.machine.phase is Phase.MONITORING:  # as HIGHRES_IMU: the model is the quad under its own autopilot
-                for det in self.detector.on_imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2):
+                for det in self.detector.on_imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2,
+                                                judge=self.machine.height_below_model_min_m() is None):  # fmt: skip
                     self._on_detection(det, now)
         elif isinstance(obj, EscInfo):
             self.esc_seen_wall = now

@@ -51,9 +51,9 @@ PX4_PARAMS: dict[str, float] = {
     # in the body frame at the delayed horizon and applies that in today's body frame: at a body rate w the
     # correction is turned by w x EKF2_DELAY_MAX and pushes the wrong way past pi/2 (PX4 PR #28751).  The SITL
     # default, 200 ms, is past pi/2 in the birotor's 8-9 rad/s spin: vehicle_attitude drifted 20-60 deg from
-    # the truth within 8-10 s and every landing crashed (measured); 30 ms covers this SITL's sensor delays
-    # (EKF2_GPS_DELAY 10 ms, the simulator's GPS has none) and leaves 0.27 rad at 9 rad/s
-    "EKF2_DELAY_MAX": 30,
+    # the truth within 8-10 s and every landing crashed (measured); 100 ms is the least PX4 v1.16.1 takes (it read
+    # back 100 when set to 30) and covers this SITL's sensor delays (EKF2_GPS_DELAY 10 ms): 0.9 rad at 9 rad/s
+    "EKF2_DELAY_MAX": 100,
 }  # fmt: skip
 AIRFRAME_AUTOSTART = 10016  # etc/init.d-posix/airframes/10016_none_iris: simulator_mavlink, quad-X, no model launched
 

@@ -116,3 +116,27 @@ def test_loopback_hover_failure_lands_on_the_model_detector_alone(tmp_path):
     assert det["source"] == "model" and det["motor"] == sc.failed_motor, det
     assert r["outcome"] == "landed", r
     assert r["detection_latency_ms"] <= 80.0, r["detection_latency_ms"]
+
+
+@pytest.mark.parametrize("judge", [True, False])
+def test_near_the_ground_the_model_evidence_is_dropped_so_a_lift_off_is_not_a_lost_motor(judge):
+    """The same lost-thrust IMU stream as above: judged, it names motor 2; with ``judge=False`` (the daemon below
+    detection.model.min_height_m, where the gear's ground reaction is not in the model) nothing is reported and
+    the baseline and CUSUMs stay empty, so the evidence does not carry over to the lift-off."""
+    af = FRAMES["paper_x"]
+    model = ModelDetector(MODEL, af)
+    fused = FusedDetector(FailureDetector(SETTINGS.detection, af.motor_speed_max_rad_s), model)
+    wq = af.hover_motor_speed_quad_rad_s / af.motor_speed_max_rad_s
+    fused.on_outputs(ActuatorOutputs(0.0, (wq,) * 4))
+    x2, y2, _ = af.motor(2).pos_frd_m
+    t_lost = af.mass_kg * af.gravity_m_s2 / 4.0
+    ix, iy, _ = af.inertia_diag_kg_m2
+    alpha = (y2 * t_lost / ix, -x2 * t_lost / iy, 0.0)
+    found = []
+    for k in range(1, 8):
+        found += fused.on_imu(0.01 * k, tuple(a * 0.01 * k for a in alpha), (0.0, 0.0, -af.gravity_m_s2 * 0.75), judge=judge)
+        fused.on_outputs(ActuatorOutputs(0.01 * k, (wq,) * 4))
+    if judge:
+        assert [d.motor for d in found] == [2]
+    else:
+        assert found == [] and model.cusum == [0.0] * 4 and model.baseline == [0.0] * 4

@@ -49,7 +49,7 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     ActuatorMotors to the ground.
 
     Asserted: detection, the OFFBOARD switch, PX4 applying the daemon's ActuatorMotors (NaN on both stopped
-    motors, seen in HIL_ACTUATOR_CONTROLS), the daemon's EKF2_DELAY_MAX check passed (PX4_PARAMS: 30 ms; the
+    motors, seen in HIL_ACTUATOR_CONTROLS), the daemon's EKF2_DELAY_MAX check passed (PX4_PARAMS: 100 ms; the
     SITL default 200 ms crashed every landing, README "PX4 v1.16"), and the landing acceptance: <= 0.5 m/s,
     <= 0.5 m from the site, <= 30 deg at touchdown and upright at rest, all from the physics."""
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
