@@ -159,6 +159,8 @@ class FailsafeMachine:
         self.engaged_at: float | None = None  # wall
         self.mode_requested_at: float | None = None  # wall
         self.mode_requests = 0
+        self.confirmed_at: float | None = None  # wall, when the companion's mode was confirmed
+        self.mode_in_heartbeat = False  # a HEARTBEAT has shown the companion's mode since the engagement
         self.touchdown_time_s: float | None = None
         self.ramp_from: tuple | None = None
         self.landed_since_s: float | None = None
@@ -204,10 +206,21 @@ class FailsafeMachine:
         if landed_state is not None:
             self.status.landed_state = landed_state
         acts: list = []
+        if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN) and main_mode == PX4_MAIN_MODE_OFFBOARD:
+            self.mode_in_heartbeat = True
         if self.phase is Phase.ENGAGING and main_mode == PX4_MAIN_MODE_OFFBOARD:
             acts += self._confirmed("heartbeat", now_s)
         elif self.phase in (Phase.LANDING, Phase.TOUCHDOWN) and main_mode != PX4_MAIN_MODE_OFFBOARD and armed:
-            acts += self._abort(f"vehicle left OFFBOARD (main mode {main_mode}) during {self.phase.value}: handing control back")
+            grace = self.s.engage.ack_heartbeat_grace_s
+            if not self.mode_in_heartbeat and self.confirmed_at is not None and now_s - self.confirmed_at <= grace:
+                # PX4 acked the switch, then sent a HEARTBEAT built from its state before it (measured on
+                # v1.16.1: main mode 4 right after the ACK); handing back here crashed a birotor landing
+                self.status.main_mode = PX4_MAIN_MODE_OFFBOARD
+                self.mode_requests += 1
+                acts += [Event("heartbeat_before_mode", {"main_mode": main_mode, "after_ack_s": round(now_s - self.confirmed_at, 3),
+                                                         "action": "asked again"}), SetMode(PX4_MAIN_MODE_OFFBOARD)]  # fmt: skip
+            else:
+                acts += self._abort(f"vehicle left OFFBOARD (main mode {main_mode}) during {self.phase.value}: handing control back")
         elif self.phase in (Phase.ENGAGING, Phase.LANDING) and not armed:
             acts += self._abort(f"vehicle disarmed during {self.phase.value}")
         elif self.phase is Phase.TOUCHDOWN and not armed:
@@ -342,6 +355,7 @@ class FailsafeMachine:
 
     def _confirmed(self, by: str, now_s: float) -> list:
         self.phase = Phase.LANDING
+        self.confirmed_at = now_s
         self.status.main_mode = PX4_MAIN_MODE_OFFBOARD  # an ACK confirms it before the next HEARTBEAT shows it
         ms = None if self.engaged_at is None else round((now_s - self.engaged_at) * 1e3, 1)
         return [Event("offboard_confirmed", {"mode_requests": self.mode_requests, "by": by, "engage_time_ms": ms})]

@@ -141,6 +141,9 @@ class EngageSettings:
     mode_retry_s: float = spec(gt=0.0, le=10.0, unit="s")
     mode_retries: int = spec(ge=1, le=1000)
     request_datagrams: int = spec(ge=1, le=5, default=2)
+    # after a COMMAND_ACK confirmed the mode, a HEARTBEAT still showing the old one this soon is PX4's older state,
+    # not the pilot leaving: asked again, not handed back (until a HEARTBEAT has shown the companion's mode)
+    ack_heartbeat_grace_s: float = spec(default=1.5, ge=0.0, le=10.0, unit="s")
 
 
 @dataclass(frozen=True)

@@ -600,3 +600,27 @@ def test_a_model_detection_below_min_height_is_ignored_and_judged_again_higher_u
         assert m.phase is Phase.MONITORING
         esc = m.on_detection(detection(4), 0.0)  # ESC evidence is not the model's: acted on at any height
         assert m.phase is Phase.ENGAGING and kinds(esc)[0] == "Event"
+
+
+def test_a_heartbeat_with_the_old_mode_right_after_the_ack_is_asked_again_not_handed_back():
+    """PX4 v1.16.1 acked OFFBOARD, then sent a HEARTBEAT still showing AUTO (main mode 4): the old code handed
+    the birotor back and it crashed at 8.5 m/s.  Within engage.ack_heartbeat_grace_s, before any HEARTBEAT
+    has shown OFFBOARD, that HEARTBEAT is PX4's older state: the machine asks again and keeps flying."""
+    m = flying_machine()
+    m.on_detection(detection(2), 1.0)
+    m.on_ack(176, 0, 1.004)  # confirmed by the ACK
+    assert m.phase is Phase.LANDING
+    acts = m.on_status(True, 4, None, 1.010)
+    assert m.phase is Phase.LANDING and acts[0].name == "heartbeat_before_mode" and acts[1] == SetMode(6)
+    assert m.on_status(True, 6, None, 1.5) == [] and m.phase is Phase.LANDING  # the next one shows OFFBOARD
+    acts = m.on_status(True, 3, None, 1.6)  # now a different mode is the pilot's: handed back at once
+    assert m.phase is Phase.ABORTED and "left OFFBOARD" in acts[0].fields["reason"]
+
+
+def test_the_old_mode_past_the_grace_is_handed_back():
+    m = flying_machine()
+    m.on_detection(detection(2), 1.0)
+    m.on_ack(176, 0, 1.004)
+    grace = SETTINGS.engage.ack_heartbeat_grace_s
+    acts = m.on_status(True, 4, None, 1.004 + grace + 0.01)
+    assert m.phase is Phase.ABORTED and isinstance(acts[-1], Release)
