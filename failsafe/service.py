@@ -21,6 +21,7 @@ from collections import Counter
 from pathlib import Path
 
 from failsafe.adapters import make_adapter, name_for_heartbeat
+from failsafe.adapters.px4_mavlink import overrides_refused
 from failsafe.airframe import load_airframe
 from failsafe.controllers import load_gains
 from failsafe.detector import FailureDetector
@@ -652,10 +653,27 @@ class FailsafeService:
                 self._send(frame)
 
     def _judge_autopilot(self, v: AutopilotVersion) -> None:
+        self._maybe_px4_dds(v)
         why = self.adapter.refuses(self.status.autopilot, v.flight_sw_version)
         if why is not None and "overrides_unsupported" not in self.blind_warned:
             self.blind_warned["overrides_unsupported"] = time.monotonic()
             self._act([Event("overrides_unsupported", {"autopilot": why, "flight_sw_version": f"0x{v.flight_sw_version:08x}"})])
+
+    def _maybe_px4_dds(self, v: AutopilotVersion) -> None:
+        """link.autopilot = "auto": a PX4 of v1.14 or later takes no SET_ACTUATOR_CONTROL_TARGET, so with a
+        [px4_dds] table in the config the daemon switches to the px4-dds adapter (only while monitoring)."""
+        if self.autopilot_forced or self.adapter.name != "px4" or self.s.px4_dds is None or self.machine.phase is not Phase.MONITORING:
+            return
+        if self.status.autopilot != dialect.MAV_AUTOPILOT_PX4 or overrides_refused(dialect.MAV_AUTOPILOT_PX4, v.flight_sw_version) is None:
+            return
+        self.adapter.close()
+        self.adapter = make_adapter("px4-dds", self.s)
+        self.adapter.start()
+        f = v.flight_sw_version
+        self.log("autopilot_identified", autopilot=self.status.autopilot, adapter=self.adapter.name,
+                 by=f"AUTOPILOT_VERSION v{f >> 24 & 0xFF}.{f >> 16 & 0xFF}.{f >> 8 & 0xFF}")  # fmt: skip
+        if self.peer is not None:
+            self._request_streams()
 
     def _blind_check(self, now: float) -> None:
         """Warn while no vehicle is heard on the port, or the vehicle sends no ESC telemetry."""

@@ -147,8 +147,9 @@ def test_px4_adapter_is_todays_path():
                and int(m.param1) == d.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS for m in msgs)  # fmt: skip
 
 
-def _vehicle_heartbeats(port: int, autopilot: int, seconds: float) -> list:
-    """Play an autopilot on loopback: HEARTBEATs to the daemon at 10 Hz; every frame it sends back."""
+def _vehicle_heartbeats(port: int, autopilot: int, seconds: float, version: int | None = None) -> list:
+    """Play an autopilot on loopback: HEARTBEATs to the daemon at 10 Hz (and AUTOPILOT_VERSION with
+    ``flight_sw_version``, if given); every frame it sends back."""
     enc = new_encoder(1, 1)
     got = []
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -158,6 +159,9 @@ def _vehicle_heartbeats(port: int, autopilot: int, seconds: float) -> list:
         while time.monotonic() < end:
             hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, autopilot, 0, 0, d.MAV_STATE_STANDBY, 3)
             s.sendto(hb.pack(enc), ("127.0.0.1", port))
+            if version is not None:
+                av = d.MAVLink_autopilot_version_message(0, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0, [0] * 18)
+                s.sendto(av.pack(enc), ("127.0.0.1", port))
             try:
                 while True:
                     got += parse_datagram(new_parser(), s.recv(65535)).messages
@@ -188,3 +192,27 @@ def test_the_daemon_picks_the_adapter_from_the_first_heartbeat_or_keeps_the_forc
     finally:
         daemon.stopped()
 
+
+
+@pytest.mark.parametrize(("version", "adapter"), [((1, 16, 1), "px4-dds"), ((1, 13, 3), "px4")])
+def test_auto_picks_px4_dds_for_a_px4_of_v1_14_or_later_from_its_autopilot_version(tmp_path, version, adapter):
+    """link.autopilot = "auto" with a [px4_dds] table (the PX4-DDS config, --autopilot auto): a PX4 HEARTBEAT
+    picks today's MAVLink path, then AUTOPILOT_VERSION v1.16.1 (no SET_ACTUATOR_CONTROL_TARGET since v1.14)
+    switches to px4-dds, which asks for EKF2_DELAY_MAX; v1.13.3 stays on the MAVLink path."""
+    port = free_udp_port()
+    daemon = DaemonProcess(port, tmp_path / "d.tlog", config=ROOT / "config" / "px4" / "failsafe_px4_dds.toml")
+    daemon.cmd += ["--autopilot", "auto", "--dds-domain", "231"]  # a domain no PX4 instance of the tests uses
+    daemon.start()
+    try:
+        v = version[0] << 24 | version[1] << 16 | version[2] << 8
+        got = _vehicle_heartbeats(port, d.MAV_AUTOPILOT_PX4, 2.0, version=v)
+        ids = [e["adapter"] for e in daemon.events("autopilot_identified")]
+        assert ids[0] == "px4" and ids[-1] == adapter, ids
+        asked = [m for m in got if m.get_type() == "PARAM_REQUEST_READ"]
+        if adapter == "px4-dds":
+            assert daemon.events("autopilot_identified")[-1]["by"] == "AUTOPILOT_VERSION v1.16.1"
+            assert any(str(m.param_id).rstrip("\x00") == "EKF2_DELAY_MAX" for m in asked)
+        else:
+            assert len(ids) == 1 and daemon.events("overrides_unsupported") == []
+    finally:
+        daemon.stopped()
