@@ -67,6 +67,26 @@ def ekf2_z_axis_error_deg(tlog: Path, truth: list, t0_s: float, t1_s: float) -> 
     return float(np.degrees(np.arccos(np.clip(np.sum(z_true * z_px4, axis=1), -1.0, 1.0))).max())
 
 
+def daemon_send_rate_hz(log: Path, r: dict) -> float | None:
+    """ActuatorMotors the daemon published per second of its flight (its 'stopped' counters over the span from
+    the first override to the end of the touchdown ramp, sim time from its own events)."""
+    stopped = first = done = None
+    for line in log.read_text().splitlines():
+        try:
+            e = json.loads(line)
+        except ValueError:
+            continue
+        if e.get("event") == "stopped":
+            stopped = e
+        elif e.get("event") == "engaging" and first is None:
+            first = e.get("sim_time_s")
+        elif e.get("event") == "done":
+            done = e.get("sim_time_s")
+    if stopped is None or first is None or done is None or done <= first:
+        return None
+    return stopped["counters"].get("actuator_motors_sent", 0) / (done - first)
+
+
 def config_with(engaged_attitude: str | None) -> tuple[Path, Path | None]:
     """The daemon's PX4-DDS config, or a copy beside it (its relative paths hold) with px4_dds.engaged_attitude set."""
     if engaged_attitude is None:
@@ -166,9 +186,11 @@ def main() -> int:
                     r["ekf2_z_axis_error_max_deg"] = ekf2_z_axis_error_deg(
                         px4.work_dir / f"failsafe-{name}.tlog", truth, r["failure_sim_s"], r["failure_sim_s"] + r["descent_s"])
                     r["wall_s"] = round(time.monotonic() - t_wall, 1)
+                    r["actuator_motors_sent_hz"] = daemon_send_rate_hz(px4.work_dir / f"failsafe-{name}.log", r)
                     rows.append(r)
                     keep = ("motor", "ok", "detection_latency_sim_ms", "applied_after_detection_sim_ms", "touchdown_speed_m_s",
-                            "touchdown_tilt_deg", "touchdown_distance_m", "rest_tilt_deg", "descent_s", "ekf2_z_axis_error_max_deg", "wall_s")  # fmt: skip
+                            "touchdown_tilt_deg", "touchdown_distance_m", "rest_tilt_deg", "descent_s", "ekf2_z_axis_error_max_deg",
+                            "actuator_motors_sent_hz", "px4_outputs_hz", "px4_output_changes_hz", "wall_s")  # fmt: skip
                     print(json.dumps({"flight": n, **{k: (round(r[k], 3) if isinstance(r[k], float) else r[k]) for k in keep}}), flush=True)
                 else:
                     continue
@@ -183,7 +205,10 @@ def main() -> int:
                        ("first applied ActuatorMotors after detection, ms sim", "applied_after_detection_sim_ms"),
                        ("touchdown speed, m/s", "touchdown_speed_m_s"), ("touchdown tilt, deg", "touchdown_tilt_deg"),
                        ("distance from the site, m", "touchdown_distance_m"), ("tilt at rest, deg", "rest_tilt_deg"),
-                       ("failure to touchdown, s", "descent_s"), ("EKF2 body-z error, max deg", "ekf2_z_axis_error_max_deg")):  # fmt: skip
+                       ("failure to touchdown, s", "descent_s"), ("EKF2 body-z error, max deg", "ekf2_z_axis_error_max_deg"),
+                       ("ActuatorMotors sent by the daemon, per s", "actuator_motors_sent_hz"),
+                       ("PX4 outputs with the daemon's command, per s", "px4_outputs_hz"),
+                       ("of which changed, per s", "px4_output_changes_hz")):  # fmt: skip
         print(f"  {label}: {spread(r.get(key) for r in flown)}")
     return 0 if rows and landed == len(rows) and not any(math.isnan(r.get("touchdown_speed_m_s", 0.0)) for r in flown) else 1
 

@@ -445,6 +445,14 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
                 raise Px4Error(f"no touchdown within 60 s of the failure; daemon {[e.get('event') for _, e in daemon.events[-10:]]}")
             time.sleep(0.05)
         td = px4.sim_request({"cmd": "status"})["touchdowns"][n_td]
+        # PX4's outputs carrying the daemon's command (both stopped motors at 0) from the detection to the
+        # touchdown, and how often they changed: the ActuatorMotors rate that reached the rotors
+        birotor = [r for r in _controls_since(px4, t_det_mono) if r[1] * 1e-6 <= td["t_s"] and r[2][det["motor"] - 1] == 0.0
+                   and r[2][partner - 1] == 0.0 and max(r[2]) > 0.0]  # fmt: skip
+        changes = sum(1 for a, b in zip(birotor, birotor[1:]) if a[2] != b[2])
+        span_s = (birotor[-1][1] - birotor[0][1]) * 1e-6 if len(birotor) > 1 else 0.0
+        out["px4_outputs_hz"] = len(birotor) / span_s if span_s > 0 else None
+        out["px4_output_changes_hz"] = changes / span_s if span_s > 0 else None
         out["touchdown_speed_m_s"] = abs(td["vertical_speed_m_s"])
         out["touchdown_tilt_deg"] = td["tilt_deg"]
         out["touchdown_outcome"] = td["outcome"]

@@ -197,6 +197,7 @@ class Px4DdsAdapter(Adapter):
             self.start()
         self.transport.publish_motors(self.motor_values(controls), timestamp_us=0)
         self.sent += 1
+        self.counters["actuator_motors_sent"] += 1
         return []  # nothing on the MAVLink link
 
     def request_control(self, codec) -> list[bytes]:
