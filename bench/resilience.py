@@ -4,6 +4,7 @@ impairment relay on the onboard link.  Prints one line per run and a table of N 
     .venv/bin/python bench/resilience.py loss --loss 0.2 --runs 10
     .venv/bin/python bench/resilience.py delay --runs 3           # 20 +- 10 ms, reordering, 10 % loss
     .venv/bin/python bench/resilience.py blackout --blackout 1.0 --runs 2
+    .venv/bin/python bench/resilience.py link --delay-ms 20 --jitter-ms 10 --reorder --loss 0 --tau 0.05 --runs 3
     .venv/bin/python bench/resilience.py kill --after 3 --runs 2   # kill -9 mid-landing, restarted at once
     .venv/bin/python bench/resilience.py sigterm --runs 2
 
@@ -46,8 +47,16 @@ def with_link(sc, link: LinkSpec | None):
     return dataclasses.replace(sc, loopback=dataclasses.replace(sc.loopback, link=link))
 
 
-def impaired_run(link: LinkSpec, out: Path) -> dict:
-    sc = with_link(load_scenario(SCENARIO), link)
+def with_tau(sc, tau_s: float | None):
+    """The motor lag of issue 8 (both time constants, for the daemon's model and the SITL's plant)."""
+    if tau_s is None:
+        return sc
+    act = dataclasses.replace(sc.actuation, motor_time_constant_up_s=tau_s, motor_time_constant_down_s=tau_s)
+    return dataclasses.replace(sc, actuation=act)
+
+
+def impaired_run(link: LinkSpec, out: Path, tau_s: float | None = None) -> dict:
+    sc = with_tau(with_link(load_scenario(SCENARIO), link), tau_s)
     report, _ = run_loopback(sc, out, lockstep=False, progress=lambda *a: None)
     evs = events(out)
     conf = first(evs, "offboard_confirmed")
@@ -195,11 +204,17 @@ def first_events(path: Path) -> list[dict]:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("case", choices=("loss", "delay", "blackout", "none", "kill", "sigterm"))
+    ap.add_argument("case", choices=("loss", "delay", "link", "blackout", "none", "kill", "sigterm"))
     ap.add_argument("--after", type=float, default=3.0, help="kill/sigterm: wall seconds after the plan")
     ap.add_argument("--loss", type=float, default=0.2)
     ap.add_argument("--blackout", type=float, default=1.0)
     ap.add_argument("--direction", choices=("to_daemon", "to_vehicle", "both"), default="to_daemon")
+    ap.add_argument("--delay-ms", type=float, default=20.0, help="link: mean one-way delay, both directions")
+    ap.add_argument("--jitter-ms", type=float, default=10.0, help="link: delay uniform in delay +- jitter")
+    ap.add_argument("--reorder", action=argparse.BooleanOptionalAction, default=True, help="link: each datagram's delay drawn on its own")
+    ap.add_argument("--jitter-dir", choices=("both", "to_daemon", "to_vehicle"), default="both",
+                    help="link: the direction(s) with the jitter and loss (the other gets the delay alone)")
+    ap.add_argument("--tau", type=float, default=None, help="motor time constant, s, up and down (default: the airframe's)")
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--seed0", type=int, default=1)
     ap.add_argument("--json", help="append each run's record here (JSON lines)")
@@ -218,12 +233,21 @@ def main() -> int:
             imp = Impairment(loss=0.1, delay_s=0.02, jitter_s=0.01, reorder=True)
             link = LinkSpec(to_daemon=imp, to_vehicle=imp, seed=seed)
             label = "20 +- 10 ms, reordering, 10% loss"
+        elif args.case == "link":
+            imp = Impairment(loss=args.loss, delay_s=args.delay_ms * 1e-3, jitter_s=args.jitter_ms * 1e-3, reorder=args.reorder)
+            clean = Impairment(delay_s=args.delay_ms * 1e-3)  # the other direction: the delay alone
+            link = LinkSpec(to_daemon=imp if args.jitter_dir != "to_vehicle" else clean,
+                            to_vehicle=imp if args.jitter_dir != "to_daemon" else clean, seed=seed)  # fmt: skip
+            label = (f"{args.delay_ms:g} +- {args.jitter_ms:g} ms{', reordering' if args.reorder else ''}, "
+                     f"{args.loss:.0%} loss" + ("" if args.jitter_dir == "both" else f" (jitter and loss {args.jitter_dir} only)"))  # fmt: skip
         elif args.case == "blackout":
             link = LinkSpec(seed=seed, blackout_s=args.blackout, blackout_after_plan_s=2.0, blackout_direction=args.direction)
             label = f"{args.blackout:g} s blackout ({args.direction}) 2 s into the plan"
         else:
             link = LinkSpec(seed=seed)
             label = "relay, no impairment"
+        if args.tau is not None:
+            label += f", tau {args.tau * 1e3:g} ms"
         out = Path(tempfile.mkdtemp(prefix=f"resil-{args.case}-"))
         t0 = time.monotonic()
         try:
@@ -231,7 +255,7 @@ def main() -> int:
                 label = f"{args.case} {args.after:g} s into the landing"
                 rec = process_run(args.case, args.after, seed, out)
             else:
-                rec = impaired_run(link, out)
+                rec = impaired_run(link, out, args.tau)
         except Exception as exc:  # noqa: BLE001 - a failed run is a result too
             rec = {"outcome": f"error: {type(exc).__name__}: {str(exc)[:200]}"}
         rec.update(case=label, seed=seed, wall_s=round(time.monotonic() - t0, 1), out=str(out))

@@ -11,6 +11,7 @@ for, the daemon designs its controllers again for it before any failure (README)
 
 from __future__ import annotations
 
+from bisect import bisect_left, insort
 from collections import deque
 from dataclasses import dataclass
 
@@ -62,10 +63,55 @@ class LinkDelayEstimator:
         return DelayEstimate(len(r), float(np.median(r)), float(np.percentile(r, 95)))
 
 
-def needed_loop_delay_s(est: DelayEstimate, sample_age_s: float, output_period_s: float, step_s: float = 0.01) -> float:
+def needed_loop_delay_s(
+    est: DelayEstimate, sample_age_s: float, output_period_s: float, step_s: float = 0.01, round_trip: bool = False
+) -> float:
     """The loop delay to design for: the measured one-way link delay plus the sample's age and the
     autopilot's output period, rounded to the nearest ``step_s`` (designs are kept to a few values).
     Not rounded up: a design for a longer delay than the real one loses the vehicle too (a 30 ms
-    design on a 20 ms loop crashed the real-time hover failure)."""
-    raw = est.one_way_s + sample_age_s + output_period_s
+    design on a 20 ms loop crashed the real-time hover failure).
+
+    ``round_trip``: the horizon of the state prediction (``control.predict_state``): the whole
+    median round trip (downlink and uplink) plus the age and the output period, which is the
+    loop's delay; a sample's own lateness is added per sample (:class:`ArrivalLag`)."""
+    link = est.rtt_median_s if round_trip else est.one_way_s
+    raw = link + sample_age_s + output_period_s
     return float(np.round(raw / step_s) * step_s)
+
+
+class ArrivalLag:
+    """How late a sample arrives compared with the recent ones (pure; times passed in).
+
+    ``lag = arrival wall time - the sample's vehicle time`` is the clock offset plus the
+    sample's age and its downlink delay; its median over the last ``window`` samples is
+    the nominal one, and a sample's lateness is its lag less the median (a sample held up
+    by jitter: > 0).  A lag more than ``resync_s`` from the median (a vehicle reboot, a
+    clock jump) starts the window again."""
+
+    def __init__(self, window: int = 200, resync_s: float = 1.0):
+        self.window = window
+        self.resync_s = resync_s
+        self._lags: deque[float] = deque()
+        self._sorted: list[float] = []
+
+    def lateness_s(self, arrival_s: float, sample_time_s: float, learn: bool = True) -> float:
+        """This sample's lateness (0 for the first), then it joins the window (``learn``; not for a
+        sample the daemon predicted, whose 'arrival' is when it was due)."""
+        lag = arrival_s - sample_time_s
+        if not learn:
+            return lag - self.median_s if self._sorted else 0.0
+        if self._sorted and abs(lag - self.median_s) > self.resync_s:
+            self._lags.clear()
+            self._sorted.clear()
+        late = lag - self.median_s if self._sorted else 0.0
+        self._lags.append(lag)
+        insort(self._sorted, lag)
+        if len(self._lags) > self.window:
+            old = self._lags.popleft()
+            del self._sorted[bisect_left(self._sorted, old)]
+        return late
+
+    @property
+    def median_s(self) -> float:
+        s = self._sorted
+        return s[len(s) // 2] if s else 0.0

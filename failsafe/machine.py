@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -36,9 +37,11 @@ from failsafe.airframe import Airframe
 from failsafe.controllers import make_controller
 from failsafe.detector import Detection
 from failsafe.landing import LandingPlan, plan_landing
+from failsafe.linkdelay import ArrivalLag
 from failsafe.planner import PlanError
 from failsafe.planner import Sample as Setpoint
 from failsafe.settings import FailsafeSettings
+from failsafe.smith import StatePredictor
 from failsafe.telemetry import Sample
 
 # The machine knows no autopilot: its "mode" is generic.  COMPANION_MODE is the mode in which the
@@ -96,6 +99,10 @@ class Event:
     fields: dict = field(default_factory=dict)
 
 
+EFFECT_WINDOW = 50  # echoes of our commands whose median corrects the effect times (0.5 s at 100 Hz); ours
+EFFECT_MAX_ERROR_S = 0.05  # s, a larger error is a mismatched echo (the same command sent twice), not the link
+
+
 @dataclass(frozen=True)
 class Internals:
     """Controller internals of one step, for the flight log."""
@@ -130,6 +137,14 @@ class FailsafeMachine:
         # one controller per possible failure, designed now: the LQR design takes
         # milliseconds, which must not delay the first override
         self.loop_delay_s = settings.control.loop_delay_s
+        # control.predict_state: each sample's state is predicted to when its command acts
+        # (failsafe/smith.py) and the controllers are designed for no delay
+        self.predictor = StatePredictor(airframe) if settings.control.predict_state else None
+        self.arrival = ArrivalLag(settings.control.arrival_window)
+        self.lateness_s = 0.0  # the last sample's (real time only)
+        # error of our effect times, measured from the vehicle's echo of our commands (real time)
+        self._effect_errors: deque[float] = deque(maxlen=EFFECT_WINDOW)
+        self.effect_offset_s = 0.0
         self.controllers = self.design_controllers(self.loop_delay_s)
         self.status = VehicleStatus()
         self.phase = Phase.MONITORING
@@ -139,7 +154,8 @@ class FailsafeMachine:
     def design_controllers(self, loop_delay_s: float) -> dict:
         """One controller per possible failure, designed for ``loop_delay_s`` (pure; milliseconds each)."""
         c = self.s.control
-        return {m.number: make_controller(c.controller, self.airframe, m.number, self.gains, self.dt_s, loop_delay_s)
+        design_delay_s = 0.0 if self.predictor is not None else loop_delay_s  # the prediction covers the delay
+        return {m.number: make_controller(c.controller, self.airframe, m.number, self.gains, self.dt_s, design_delay_s)
                 for m in self.airframe.motors}  # fmt: skip
 
     def use_controllers(self, controllers: dict, loop_delay_s: float) -> bool:
@@ -163,6 +179,9 @@ class FailsafeMachine:
         self.ramp_from: tuple | None = None
         self.landed_since_s: float | None = None
         self.stale = False
+        self.own_commands = False  # our commands are in the state predictor's history
+        self._echoed: set[float] = set()  # effect times of our commands the vehicle has echoed
+        self._raw_effect: dict[float, float] = {}  # our commands' effect times before the echo's correction
         self.last_controls: tuple | None = None
         self.internals: Internals | None = None
 
@@ -208,6 +227,45 @@ class FailsafeMachine:
             acts.append(Event("monitoring", {"reason": "vehicle armed again: new flight"}))
         return acts
 
+    def on_outputs(self, time_s: float, fractions) -> None:
+        """The vehicle's own motor outputs (ACTUATOR_OUTPUT_STATUS, stamped ``time_s``): what the rotors
+        have before our commands act, for the state prediction; ignored once ours are in flight."""
+        if self.predictor is None or len(fractions) < 4:
+            return
+        if not all(math.isfinite(f) for f in fractions[:4]) or not math.isfinite(time_s):
+            return
+        wmax = self.airframe.motor_speed_max_rad_s
+        effect = time_s + self.s.detection.model.command_delay_s
+        if self.own_commands:
+            self._calibrate_effect(effect, fractions)
+            return
+        if self.predictor.times_s and effect <= self.predictor.times_s[-1] - 1.0:
+            self.predictor.reset()  # a clock jump back (a reboot): start the history again
+        self.predictor.record(effect, [min(max(f, 0.0), 1.0) * wmax for f in fractions[:4]])
+
+    def _calibrate_effect(self, applied_from_s: float, fractions) -> None:
+        """The vehicle's echo of one of our commands: it acted from ``applied_from_s``; the first echo
+        of each, less the time we assumed, is a sample of the error of our effect times; their median
+        over the last ``EFFECT_WINDOW`` corrects the next ones (the link's real delay, and its tick)."""
+        p = self.predictor
+        wmax = self.airframe.motor_speed_max_rad_s
+        for t_b, cmd in zip(reversed(p.times_s), reversed(p.speeds)):
+            if t_b < applied_from_s - 0.2:
+                return
+            if t_b in self._echoed:
+                continue
+            if all(abs(c / wmax - f) < 2e-6 or k in p.failed for k, (c, f) in enumerate(zip(cmd, fractions[:4]))):
+                self._echoed.add(t_b)
+                raw = self._raw_effect.get(t_b)
+                if raw is None:
+                    return
+                err = applied_from_s - raw
+                if abs(err) <= EFFECT_MAX_ERROR_S:
+                    self._effect_errors.append(err)
+                    ordered = sorted(self._effect_errors)
+                    self.effect_offset_s = ordered[len(ordered) // 2]
+                return
+
     def on_landed_state(self, landed_state: int) -> None:
         """EXTENDED_SYS_STATE: the landed state alone (touchdown and 'flying' read it)."""
         self.status.landed_state = landed_state
@@ -232,6 +290,10 @@ class FailsafeMachine:
         self.birotor = self.airframe.birotor(det.motor)
         self.controller = self.controllers[det.motor]
         self.controller.reset()
+        if self.predictor is not None:
+            # the vehicle's own outputs so far stay in its history (what the rotors had before ours act)
+            self.predictor.set_failed([det.motor])
+        self.own_commands = False
         self.phase = Phase.ENGAGING
         acts: list = [
             Event("detected", {"motor": det.motor, "kind": det.kind, "source": det.source, "time_s": det.time_s, **det.evidence})
@@ -255,7 +317,10 @@ class FailsafeMachine:
                                        "controller": self.s.control.controller}))  # fmt: skip
         return acts
 
-    def on_sample(self, sample: Sample, now_s: float) -> list:
+    def on_sample(self, sample: Sample, now_s: float, real: bool = True) -> list:
+        """A sample; ``real`` False for one the I/O layer predicted (its lateness is not measured)."""
+        if not self.s.link.lockstep:
+            self.lateness_s = self.arrival.lateness_s(now_s, sample.time_s, learn=real)
         self.last_sample = sample
         acts: list = []
         if self.stale:
@@ -265,6 +330,8 @@ class FailsafeMachine:
             # unwinds it), so it starts again from the live state
             if self.controller is not None:
                 self.controller.reset()
+            if self.predictor is not None:
+                self.predictor.reset()  # the safe descent's commands are not in its history
             acts.append(Event("telemetry_resumed", {"time_s": sample.time_s, "controller_reset": self.controller is not None}))
         if self.phase is Phase.ENGAGING:
             if self.engage_time_s is None:
@@ -384,9 +451,40 @@ class FailsafeMachine:
             return Setpoint(0.0, tuple(p), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         return self.landing.plan.update(sample.time_s - self.engage_time_s)
 
+    def effect_time_s(self, sample: Sample) -> float:
+        return self._effect_times(sample)[0]
+
+    def _effect_times(self, sample: Sample) -> tuple[float, float]:
+        """When the command answering ``sample`` acts on the vehicle (its clock): the loop delay
+        after the sample, plus how late it came (real time; held to [-1, 3] control periods)."""
+        longest = max(3.0 * self.dt_s, self.s.telemetry.predict_max_s + self.dt_s)  # a lost sample is predicted this far
+        late = 0.0 if self.s.link.lockstep else min(max(self.lateness_s, -self.dt_s), longest)
+        raw = sample.time_s + self.loop_delay_s + late  # before the echo's correction
+        if not self.s.link.lockstep:
+            late += self.effect_offset_s
+        grid = self.s.control.output_period_s
+        if grid <= 0.0:
+            return sample.time_s + self.loop_delay_s + late, raw
+        # the autopilot applies a command at its next output tick: on the grid of its sample
+        # times (the in-repo SITL stamps its samples on its ticks); the nearest tick, as measured
+        return sample.time_s + grid * round((self.loop_delay_s + late) / grid), raw
+
     def _step(self, sample: Sample) -> tuple:
         sp = self._setpoint(sample)
-        out = self.controller.update(sample.time_s, sample.state, sp)
+        if self.predictor is None:
+            out = self.controller.update(sample.time_s, sample.state, sp)
+        else:
+            t_eff, raw = self._effect_times(sample)
+            self._raw_effect[t_eff] = raw
+            if len(self._raw_effect) > 400:  # 4 s at 100 Hz: far longer than any echo takes
+                for k in list(self._raw_effect)[:200]:
+                    del self._raw_effect[k]
+                    self._echoed.discard(k)
+            state = self.predictor.predict(sample.state, sample.time_s, t_eff)
+            ahead = Sample(t_eff, sample.time_usec, state)
+            out = self.controller.update(t_eff, state, self._setpoint(ahead))
+            self.predictor.record(t_eff, out.motor_speed_cmd_rad_s)
+            self.own_commands = True
         st = sample.state
         self.internals = Internals(
             sample.time_s,

@@ -372,6 +372,7 @@ class FailsafeService:
         elif isinstance(obj, ActuatorOutputs):
             if not self.detector.on_outputs(obj):
                 self.counters["outputs_out_of_scale"] += 1
+            self.machine.on_outputs(obj.time_s, obj.fractions)  # the state prediction's history before engagement
         elif isinstance(obj, Status):
             self.status = obj
             self.seen_status = True
@@ -415,7 +416,7 @@ class FailsafeService:
         if time_usec is not None:
             sample = type(sample)(sample.time_s, time_usec, sample.state)
         real, until = self.real_sample, self.predicted_until_s
-        if until is not None and real is not None and real.time_s < sample.time_s <= until:
+        if until is not None and real is not None and real.time_s < sample.time_s <= until + 1e-6:  # float sums: 1 us
             self.counters["samples_late_after_prediction"] += 1  # its step was taken on the prediction
             return
         self.last_sample_wall = now
@@ -437,7 +438,8 @@ class FailsafeService:
         self.predicted_until_s = real.time_s + dt
         self.last_fed_wall = now
         self.counters["samples_predicted"] += 1
-        self._feed(predict_sample(real, dt), now)
+        p = self.machine.predictor  # control.predict_state: the airframe model over the commands in flight
+        self._feed(p.predict_sample(real, dt) if p is not None else predict_sample(real, dt), now, real=False)
         return True
 
     def _arm_prediction(self) -> None:
@@ -463,8 +465,8 @@ class FailsafeService:
             self.counters["handler_errors"] += 1
             self.log("handler_error", message="prediction", error=f"{type(exc).__name__}: {exc}")
 
-    def _feed(self, sample, now: float) -> None:
-        acts = self.machine.on_sample(sample, now)
+    def _feed(self, sample, now: float, real: bool = True) -> None:
+        acts = self.machine.on_sample(sample, now, real=real)
         self._arm_prediction()
         answered = any(isinstance(a, Override) and a.time_usec == sample.time_usec for a in acts)
         self._act(acts)
@@ -722,7 +724,7 @@ class FailsafeService:
             if est is None:
                 continue
             c = self.s.control
-            need = needed_loop_delay_s(est, c.sample_age_s, c.output_period_s)
+            need = needed_loop_delay_s(est, c.sample_age_s, c.output_period_s, round_trip=c.predict_state)
             self._over_design = self._over_design + 1 if need > self.machine.loop_delay_s + 1e-9 else 0
             if self._over_design >= 3 and self._redesign_pending is None and self.machine.phase is Phase.MONITORING:
                 self._redesign_pending = need

@@ -130,6 +130,11 @@ class ControlSettings:
     link_probe_period_s: float = spec(ge=0.0, le=60.0, unit="s", default=1.0)
     sample_age_s: float = spec(ge=0.0, le=0.1, unit="s", default=0.01)
     output_period_s: float = spec(ge=0.0, le=0.1, unit="s", default=0.01)
+    # predict each sample's state to when its command acts (failsafe/smith.py) with the airframe's
+    # model and the commands in flight, and design the controllers for no delay; then the loop
+    # delay is the prediction's horizon (measured online: the whole round trip + age + output)
+    predict_state: bool = spec(default=False)
+    arrival_window: int = spec(ge=1, le=10000, default=200)  # samples whose arrival lag gives the nominal one
 
 
 @dataclass(frozen=True)

@@ -752,7 +752,7 @@ def _drop(table, key):
 
 
 BAD_CONFIGS = [
-    ("unknown-key", _set("control", "bogus", 1), "control.bogus = 1 is an unknown key (allowed: keys controller, gains, link_probe_period_s, loop_delay_s,"),
+    ("unknown-key", _set("control", "bogus", 1), "control.bogus = 1 is an unknown key (allowed: keys arrival_window, controller, gains, link_probe_period_s, loop_delay_s,"),
     ("misspelt-key", _set("link", "listen_prot", 14540), "link.listen_prot = 14540 is an unknown key (allowed: keys "),
     ("rate-too-high", _set("control", "rate_hz", 1000), "control.rate_hz = 1000.0 is out of range (allowed: >= 10.0 and <= 500.0, in Hz)"),
     ("port-out-of-range", _set("link", "listen_port", 70000), "link.listen_port = 70000 is out of range (allowed: >= 1 and <= 65535)"),
