@@ -155,7 +155,10 @@ class FailsafeMachine:
         """One controller per possible failure, designed for ``loop_delay_s`` (pure; milliseconds each)."""
         c = self.s.control
         design_delay_s = 0.0 if self.predictor is not None else loop_delay_s  # the prediction covers the delay
-        return {m.number: make_controller(c.controller, self.airframe, m.number, self.gains, self.dt_s, design_delay_s)
+        gains = self.gains
+        if self.predictor is not None and hasattr(gains, "r_torque"):
+            gains = dataclasses.replace(gains, r_torque=gains.r_torque * c.predict_r_torque_scale)
+        return {m.number: make_controller(c.controller, self.airframe, m.number, gains, self.dt_s, design_delay_s)
                 for m in self.airframe.motors}  # fmt: skip
 
     def use_controllers(self, controllers: dict, loop_delay_s: float) -> bool:

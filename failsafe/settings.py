@@ -134,6 +134,9 @@ class ControlSettings:
     # model and the commands in flight, and design the controllers for no delay; then the loop
     # delay is the prediction's horizon (measured online: the whole round trip + age + output)
     predict_state: bool = spec(default=False)
+    # with predict_state, the reduced-attitude LQR's torque weight r_torque is multiplied by this: a
+    # softer loop, as the prediction's residual error under jitter is about one output tick
+    predict_r_torque_scale: float = spec(ge=1.0, le=1e4, default=1.0)
     arrival_window: int = spec(ge=1, le=10000, default=200)  # samples whose arrival lag gives the nominal one
 
 

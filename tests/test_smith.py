@@ -119,3 +119,60 @@ def test_arrival_lateness_is_measured_against_the_median_lag():
     # a vehicle reboot (its clock restarts): a new window, not a 1000 s lateness
     assert lag.lateness_s(offset + 5.0, 0.01) == 0.0
     assert lag.median_s == pytest.approx(offset + 4.99)
+
+
+def _machine():
+    from failsafe.controllers import load_gains
+    from failsafe.machine import FailsafeMachine
+    from failsafe.settings import load_settings
+
+    s = load_settings(ROOT / "config" / "failsafe.toml")
+    assert s.control.predict_state and not s.link.lockstep
+    af = load_airframe(s.path(s.airframe))
+    return FailsafeMachine(s, af, load_gains(s.control.controller, s.path(s.control.gains)))
+
+
+def test_effect_times_lie_on_the_output_grid_and_the_vehicles_echo_corrects_them():
+    """The command answering a sample acts at the vehicle's output tick nearest to sample time +
+    loop delay + the sample's lateness; the vehicle's ACTUATOR_OUTPUT_STATUS echo of our commands
+    says when they really acted, and the median error moves the next effect times."""
+    from failsafe.telemetry import Sample
+
+    m = _machine()
+    grid = m.s.control.output_period_s
+    m.loop_delay_s = 0.06
+    st = spinning_state()
+    for k in range(5):  # a nominal lag of 25 ms
+        m.lateness_s = m.arrival.lateness_s(100.025 + 0.01 * k, 8.0 + 0.01 * k)
+    assert m.lateness_s == pytest.approx(0.0)
+    t_eff, raw = m._effect_times(Sample(8.04, 8_040_000, st))
+    assert raw == pytest.approx(8.10) and t_eff == pytest.approx(8.10)
+    m.lateness_s = m.arrival.lateness_s(100.0316, 8.0)  # 6.6 ms late: the next tick but one
+    assert m._effect_times(Sample(8.0, 8_000_000, st))[0] == pytest.approx(8.07)
+    assert abs(m._effect_times(Sample(8.0, 8_000_000, st))[0] / grid - round(8.07 / grid)) < 1e-9
+    # our commands, and the vehicle's echo: each acted 10 ms earlier than assumed
+    m.own_commands = True
+    wmax = m.airframe.motor_speed_max_rad_s
+    for k in range(9):
+        t_b = 8.10 + 0.01 * k
+        cmd = (wmax * (0.5 + 0.01 * k), 0.0, wmax * 0.7, 0.0)
+        m.predictor.record(t_b, cmd)
+        m._raw_effect[t_b] = t_b
+        m.on_outputs(t_b - 0.01 - m.s.detection.model.command_delay_s, [c / wmax for c in cmd])
+    assert m.effect_offset_s == pytest.approx(-0.01)
+    m.lateness_s = 0.0
+    assert m._effect_times(Sample(8.04, 8_040_000, st))[0] == pytest.approx(8.09)
+    # an echo that matches none of our commands changes nothing
+    m.on_outputs(8.3, [0.123, 0.0, 0.456, 0.0])
+    assert m.effect_offset_s == pytest.approx(-0.01)
+
+
+def test_the_vehicles_own_outputs_before_engagement_are_what_the_prediction_starts_from():
+    m = _machine()
+    wmax = m.airframe.motor_speed_max_rad_s
+    m.on_outputs(5.0, [0.5, 0.6, 0.7, 0.8])
+    m.on_outputs(5.01, [0.5, 0.6, 0.7, math.nan])  # not finite: ignored
+    delay = m.s.detection.model.command_delay_s
+    assert m.predictor.command_at(5.0 + delay) == pytest.approx((0.5 * wmax, 0.6 * wmax, 0.7 * wmax, 0.8 * wmax))
+    m.predictor.set_failed([2])  # at engagement: the failed motor gives nothing, before and after
+    assert m.predictor.command_at(5.0 + delay)[1] == 0.0
