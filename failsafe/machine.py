@@ -182,6 +182,7 @@ class FailsafeMachine:
         self.ramp_from: tuple | None = None
         self.landed_since_s: float | None = None
         self.stale = False
+        self.blind = False  # a telemetry gap flown on the state prediction (control.predict_state)
         self.own_commands = False  # our commands are in the state predictor's history
         self._echoed: set[float] = set()  # effect times of our commands the vehicle has echoed
         self._raw_effect: dict[float, float] = {}  # our commands' effect times before the echo's correction
@@ -325,6 +326,13 @@ class FailsafeMachine:
         if not self.s.link.lockstep:
             self.lateness_s = self.arrival.lateness_s(now_s, sample.time_s, learn=real)
         self.last_sample = sample
+        if self.blind and real:
+            self.blind = False
+            acts_blind = [
+                Event("telemetry_resumed", {"time_s": sample.time_s, "controller_reset": False, "flown_on": "state prediction"})
+            ]
+        else:
+            acts_blind = []
         acts: list = []
         if self.stale:
             self.stale = False
@@ -336,6 +344,7 @@ class FailsafeMachine:
             if self.predictor is not None:
                 self.predictor.reset()  # the safe descent's commands are not in its history
             acts.append(Event("telemetry_resumed", {"time_s": sample.time_s, "controller_reset": self.controller is not None}))
+        acts += acts_blind
         if self.phase is Phase.ENGAGING:
             if self.engage_time_s is None:
                 self.engage_time_s = sample.time_s
@@ -398,6 +407,15 @@ class FailsafeMachine:
         self.status.main_mode = PX4_MAIN_MODE_OFFBOARD  # an ACK confirms it before the next HEARTBEAT shows it
         ms = None if self.engaged_at is None else round((now_s - self.engaged_at) * 1e3, 1)
         return [Event("offboard_confirmed", {"mode_requests": self.mode_requests, "by": by, "engage_time_ms": ms})]
+
+    def on_blind(self, age_s: float) -> list:
+        """Telemetry stopped for ``age_s`` (wall) but the loop goes on, on the state prediction
+        (control.predict_state, up to telemetry.model_predict_max_s): said once per gap."""
+        if self.phase not in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN) or self.blind:
+            return []
+        self.blind = True
+        return [Event("telemetry_stale", {"age_s": round(age_s, 3), "action": "state prediction",
+                                          "for_at_most_s": self.s.telemetry.model_predict_max_s})]  # fmt: skip
 
     def on_stale(self, age_s: float, now_s: float) -> list:
         """Telemetry stopped for ``age_s`` (wall): hold the safe descent thrust."""
@@ -485,6 +503,14 @@ class FailsafeMachine:
                     self._echoed.discard(k)
             state = self.predictor.predict(sample.state, sample.time_s, t_eff)
             ahead = Sample(t_eff, sample.time_usec, state)
+            if getattr(self.controller, "t_row", ()) and self.predictor.times_s:
+                # lagging rotors: the realised torque at t_eff from the predictor's rotor model (its own
+                # per-step recursion assumes one step per period, which jitter breaks)
+                w, b = self.predictor.rotor_speeds_at(t_eff), self.birotor
+                kt = self.airframe.thrust_coeff_n_s2
+                self.controller.torque_est_n_m = kt * (
+                    b.plus_x_m * w[b.plus_motor - 1] ** 2 + b.minus_x_m * w[b.minus_motor - 1] ** 2
+                )
             out = self.controller.update(t_eff, state, self._setpoint(ahead))
             self.predictor.record(t_eff, out.motor_speed_cmd_rad_s)
             self.own_commands = True

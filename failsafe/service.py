@@ -14,6 +14,7 @@ vehicle's message timestamps.
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import socket
 import time
@@ -433,13 +434,21 @@ class FailsafeService:
                 or now - self.last_fed_wall < 1.5 * period - 1e-4):  # fmt: skip
             return False
         dt = m.last_sample.time_s + period - real.time_s
-        if dt > self.s.telemetry.predict_max_s + 1e-9:
+        p = m.predictor  # control.predict_state: the airframe model over the commands in flight
+        if p is not None:  # the sample due now, by the wall time since the last real one (timers run late)
+            dt = max(dt, period * math.floor((now - self.last_sample_wall) / period + 1e-6))
+        if dt > (self.s.telemetry.model_predict_max_s if p is not None else self.s.telemetry.predict_max_s) + 1e-9:
             return False
         self.predicted_until_s = real.time_s + dt
         self.last_fed_wall = now
         self.counters["samples_predicted"] += 1
-        p = self.machine.predictor  # control.predict_state: the airframe model over the commands in flight
-        self._feed(p.predict_sample(real, dt) if p is not None else predict_sample(real, dt), now, real=False)
+        if p is not None:  # on from the newest sample fed (a blackout is predicted one period at a time)
+            base = m.last_sample if m.last_sample.time_s >= real.time_s else real
+            if not m.blind and now - self.last_sample_wall > self.s.telemetry.stale_after_s:
+                self._act(m.on_blind(now - self.last_sample_wall))
+            self._feed(p.predict_sample(base, real.time_s + dt - base.time_s), now, real=False)
+        else:
+            self._feed(predict_sample(real, dt), now, real=False)
         return True
 
     def _arm_prediction(self) -> None:
@@ -700,7 +709,8 @@ class FailsafeService:
             self._act(self.machine.tick(now))  # the OFFBOARD request and its retries, with or without samples
             self._save_state(now)
             age = now - (self.last_sample_wall or now)
-            if not self.s.link.lockstep and age > stale_after:
+            blind_ok = self.machine.predictor is not None and age <= self.s.telemetry.model_predict_max_s
+            if not self.s.link.lockstep and age > stale_after and not blind_ok:  # else flown on the model's prediction
                 self._act(self.machine.on_stale(age, now))
             elif now - self.last_override_wall >= period and self.last_override is not None:
                 self._send_all(self.adapter.output(self.codec, self.last_override.time_usec, self.last_override.controls))

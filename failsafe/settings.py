@@ -93,6 +93,9 @@ class TelemetrySettings:
     resync_samples: int = spec(ge=2, le=1000)
     resync_silence_s: float = spec(gt=0.0, le=10.0, unit="s")
     predict_max_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.05)
+    # with control.predict_state: a telemetry gap is flown on the model's prediction this long
+    # (attitude control kept), then the safe descent thrust as without it
+    model_predict_max_s: float = spec(ge=0.0, le=5.0, unit="s", default=0.05)
 
 
 @dataclass(frozen=True)

@@ -176,3 +176,24 @@ def test_the_vehicles_own_outputs_before_engagement_are_what_the_prediction_star
     assert m.predictor.command_at(5.0 + delay) == pytest.approx((0.5 * wmax, 0.6 * wmax, 0.7 * wmax, 0.8 * wmax))
     m.predictor.set_failed([2])  # at engagement: the failed motor gives nothing, before and after
     assert m.predictor.command_at(5.0 + delay)[1] == 0.0
+
+
+def test_a_telemetry_gap_is_flown_on_the_prediction_and_said_once():
+    """control.predict_state: a gap is announced once (telemetry_stale, action 'state prediction'),
+    predicted samples keep the loop stepping, and the next real sample resumes without a reset."""
+    from failsafe.detector import Detection
+    from failsafe.machine import MAV_LANDED_STATE_IN_AIR, Event
+    from failsafe.telemetry import Sample
+
+    m = _machine()
+    m.on_sample(Sample(8.99, 8_990_000, spinning_state()), 99.99)
+    m.on_landed_state(MAV_LANDED_STATE_IN_AIR)
+    m.on_detection(Detection(2, "motor_off", "esc_failure_flags", 8.99), 99.99)
+    acts = m.on_blind(0.12)
+    assert [(a.name, a.fields["action"]) for a in acts if isinstance(a, Event)] == [("telemetry_stale", "state prediction")]
+    assert m.on_blind(0.5) == [] and m.blind
+    st = spinning_state()
+    m.on_sample(Sample(9.0, 9_000_000, st), 100.0, real=False)
+    assert m.blind  # a predicted sample does not end the gap
+    names = [a.name for a in m.on_sample(Sample(9.3, 9_300_000, st), 100.3) if isinstance(a, Event)]
+    assert "telemetry_resumed" in names and not m.blind
