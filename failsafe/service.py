@@ -430,8 +430,8 @@ class FailsafeService:
         has not come (lost or late), so the loop steps on a dead-reckoned one (predict_sample)
         for up to telemetry.predict_max_s past the last real sample."""
         m, real = self.machine, self.real_sample
-        if (self.s.link.lockstep or real is None or m.last_sample is None or m.phase not in ACTIVE_PHASES
-                or now - self.last_fed_wall < 1.5 * period - 1e-4):  # fmt: skip
+        if (self.s.link.lockstep or real is None or m.last_sample is None or m.phase not in ACTIVE_PHASES or m.stale
+                or now - self.last_fed_wall < 1.5 * period - 1e-4):  # fmt: skip  (stale: the safe descent flies)
             return False
         dt = m.last_sample.time_s + period - real.time_s
         p = m.predictor  # control.predict_state: the airframe model over the commands in flight

@@ -243,13 +243,18 @@ def test_sigterm_mid_landing_lands_first_then_exits_0(tmp_path):
 
 
 def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
-    """Real time: the SITL process is frozen (SIGSTOP) for 0.5 s mid-landing."""
+    """Real time: the SITL process is frozen (SIGSTOP) for 0.5 s mid-landing.  The gap is flown on
+    the state prediction (control.predict_state) for telemetry.model_predict_max_s, here 0.2 s, then
+    on the safe descent thrust until telemetry resumes."""
     sc = scenario("case_a")
     ports = Ports.fresh()
     procs = Processes()
     try:
         s_cfg = sitl_config(sc, ports, tmp_path)
         f_cfg = failsafe_config(sc, ports, tmp_path, lockstep=False)
+        text = f_cfg.read_text()
+        assert text.count("model_predict_max_s = 2.5") == 1, "the daemon config's blackout prediction moved"
+        f_cfg.write_text(text.replace("model_predict_max_s = 2.5", "model_predict_max_s = 0.2"))
         sitl = procs.start(
             "sitl",
             [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--report", str(tmp_path / "sitl.json")],
@@ -285,10 +290,13 @@ def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
 
     # the spell the SIGSTOP caused (a frozen in-air start may show a first, short one at t = 0)
     ev = tail.events
-    i = next(k for k, e in enumerate(ev) if e["event"] == "telemetry_stale" and wall(e) >= stopped_at - 0.001)
+    j = next(k for k, e in enumerate(ev) if e["event"] == "telemetry_stale" and wall(e) >= stopped_at - 0.001)
+    assert ev[j]["action"] == "state prediction"  # first flown on the prediction...
+    i = next(k for k, e in enumerate(ev) if k > j and e["event"] == "telemetry_stale")
     stale = ev[i]
     resumed = next(e for e in ev[i:] if e["event"] == "telemetry_resumed")
-    assert stale["action"] == "safe descent thrust"
+    assert stale["action"] == "safe descent thrust"  # ...then, past model_predict_max_s, the safe descent
+    assert 0.05 <= wall(stale) - wall(ev[j]) <= 0.25, (ev[j], stale)  # said at 0.1 s of age, the fallback at 0.2 s
     # SIGTERM mid-landing, twice: the second cuts the landing short, and it says what it hands back
     assert tail.first("stop_forced")["by"] == "second signal"
     aborted = tail.first("aborted")
