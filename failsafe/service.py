@@ -14,6 +14,7 @@ vehicle's message timestamps.
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import socket
 import time
@@ -376,6 +377,7 @@ class FailsafeService:
         elif isinstance(obj, ActuatorOutputs):
             if not self.detector.on_outputs(obj):
                 self.counters["outputs_out_of_scale"] += 1
+            self.machine.on_outputs(obj.time_s, obj.fractions)  # the state prediction's history before engagement
         elif isinstance(obj, Status):
             self.status = obj
             self.seen_status = True
@@ -421,7 +423,7 @@ class FailsafeService:
         if time_usec is not None:
             sample = type(sample)(sample.time_s, time_usec, sample.state)
         real, until = self.real_sample, self.predicted_until_s
-        if until is not None and real is not None and real.time_s < sample.time_s <= until:
+        if until is not None and real is not None and real.time_s < sample.time_s <= until + 1e-6:  # float sums: 1 us
             self.counters["samples_late_after_prediction"] += 1  # its step was taken on the prediction
             return
         self.last_sample_wall = now
@@ -434,16 +436,25 @@ class FailsafeService:
         has not come (lost or late), so the loop steps on a dead-reckoned one (predict_sample)
         for up to telemetry.predict_max_s past the last real sample."""
         m, real = self.machine, self.real_sample
-        if (self.s.link.lockstep or real is None or m.last_sample is None or m.phase not in ACTIVE_PHASES
-                or now - self.last_fed_wall < 1.5 * period - 1e-4):  # fmt: skip
+        if (self.s.link.lockstep or real is None or m.last_sample is None or m.phase not in ACTIVE_PHASES or m.stale
+                or now - self.last_fed_wall < 1.5 * period - 1e-4):  # fmt: skip  (stale: the safe descent flies)
             return False
         dt = m.last_sample.time_s + period - real.time_s
-        if dt > self.s.telemetry.predict_max_s + 1e-9:
+        p = m.predictor  # control.predict_state: the airframe model over the commands in flight
+        if p is not None:  # the sample due now, by the wall time since the last real one (timers run late)
+            dt = max(dt, period * math.floor((now - self.last_sample_wall) / period + 1e-6))
+        if dt > (self.s.telemetry.model_predict_max_s if p is not None else self.s.telemetry.predict_max_s) + 1e-9:
             return False
         self.predicted_until_s = real.time_s + dt
         self.last_fed_wall = now
         self.counters["samples_predicted"] += 1
-        self._feed(predict_sample(real, dt), now)
+        if p is not None:  # on from the newest sample fed (a blackout is predicted one period at a time)
+            base = m.last_sample if m.last_sample.time_s >= real.time_s else real
+            if not m.blind and now - self.last_sample_wall > self.s.telemetry.stale_after_s:
+                self._act(m.on_blind(now - self.last_sample_wall))
+            self._feed(p.predict_sample(base, real.time_s + dt - base.time_s), now, real=False)
+        else:
+            self._feed(predict_sample(real, dt), now, real=False)
         return True
 
     def _arm_prediction(self) -> None:
@@ -469,8 +480,8 @@ class FailsafeService:
             self.counters["handler_errors"] += 1
             self.log("handler_error", message="prediction", error=f"{type(exc).__name__}: {exc}")
 
-    def _feed(self, sample, now: float) -> None:
-        acts = self.machine.on_sample(sample, now)
+    def _feed(self, sample, now: float, real: bool = True) -> None:
+        acts = self.machine.on_sample(sample, now, real=real)
         self._arm_prediction()
         answered = any(isinstance(a, Override) and a.time_usec == sample.time_usec for a in acts)
         self._act(acts)
@@ -721,7 +732,8 @@ class FailsafeService:
             self._act(self.machine.tick(now))  # the OFFBOARD request and its retries, with or without samples
             self._save_state(now)
             age = now - (self.last_sample_wall or now)
-            if not self.s.link.lockstep and age > stale_after:
+            blind_ok = self.machine.predictor is not None and age <= self.s.telemetry.model_predict_max_s
+            if not self.s.link.lockstep and age > stale_after and not blind_ok:  # else flown on the model's prediction
                 self._act(self.machine.on_stale(age, now))
             elif now - self.last_override_wall >= period and self.last_override is not None:
                 self._send_all(self.adapter.output(self.codec, self.last_override.time_usec, self.last_override.controls))
@@ -745,7 +757,7 @@ class FailsafeService:
             if est is None:
                 continue
             c = self.s.control
-            need = needed_loop_delay_s(est, c.sample_age_s, c.output_period_s)
+            need = needed_loop_delay_s(est, c.sample_age_s, c.output_period_s, round_trip=c.predict_state)
             self._over_design = self._over_design + 1 if need > self.machine.loop_delay_s + 1e-9 else 0
             if self._over_design >= 3 and self._redesign_pending is None and self.machine.phase is Phase.MONITORING:
                 self._redesign_pending = need

@@ -97,6 +97,9 @@ class TelemetrySettings:
     resync_samples: int = spec(ge=2, le=1000)
     resync_silence_s: float = spec(gt=0.0, le=10.0, unit="s")
     predict_max_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.05)
+    # with control.predict_state: a telemetry gap is flown on the model's prediction this long
+    # (attitude control kept), then the safe descent thrust as without it
+    model_predict_max_s: float = spec(ge=0.0, le=5.0, unit="s", default=0.05)
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,14 @@ class ControlSettings:
     link_probe_period_s: float = spec(ge=0.0, le=60.0, unit="s", default=1.0)
     sample_age_s: float = spec(ge=0.0, le=0.1, unit="s", default=0.01)
     output_period_s: float = spec(ge=0.0, le=0.1, unit="s", default=0.01)
+    # predict each sample's state to when its command acts (failsafe/smith.py) with the airframe's
+    # model and the commands in flight, and design the controllers for no delay; then the loop
+    # delay is the prediction's horizon (measured online: the whole round trip + age + output)
+    predict_state: bool = spec(default=False)
+    # with predict_state, the reduced-attitude LQR's torque weight r_torque is multiplied by this: a
+    # softer loop, as the prediction's residual error under jitter is about one output tick
+    predict_r_torque_scale: float = spec(ge=1.0, le=1e4, default=1.0)
+    arrival_window: int = spec(ge=1, le=10000, default=200)  # samples whose arrival lag gives the nominal one
 
 
 @dataclass(frozen=True)
