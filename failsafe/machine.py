@@ -375,10 +375,12 @@ class FailsafeMachine:
                 self.predictor.reset()  # the safe descent's commands are not in its history
             acts.append(Event("telemetry_resumed", {"time_s": sample.time_s, "controller_reset": self.controller is not None}))
         acts += acts_blind
+        if self.phase in (Phase.ENGAGING, Phase.LANDING) and self.engage_time_s is None:
+            # the first sample since the engagement (a restarted daemon can engage, and have OFFBOARD acked,
+            # before its first sample: it then plans from the next one all the same)
+            self.engage_time_s = sample.time_s
+            self.engage_pos_ned_m = sample.state.pos_ned_m
         if self.phase is Phase.ENGAGING:
-            if self.engage_time_s is None:
-                self.engage_time_s = sample.time_s
-                self.engage_pos_ned_m = sample.state.pos_ned_m
             handshake = self.tick(now_s)  # a retry goes behind this sample's override
             if self.phase is not Phase.ENGAGING:
                 return acts + handshake

@@ -624,3 +624,16 @@ def test_the_old_mode_past_the_grace_is_handed_back():
     grace = SETTINGS.engage.ack_heartbeat_grace_s
     acts = m.on_status(True, 4, None, 1.004 + grace + 0.01)
     assert m.phase is Phase.ABORTED and isinstance(acts[-1], Release)
+
+
+def test_an_engagement_acked_before_any_sample_still_plans_from_the_next_samples():
+    """A restarted daemon (resume) detects the failure from ESC flags and has OFFBOARD acked before its first
+    attitude/position sample; measured in a kill -9 run it then never planned and hovered for 80 s."""
+    m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
+    m.on_status(True, 3, 2, 0.0)  # armed, in the air: no sample yet
+    m.on_detection(detection(2), 0.0)
+    m.on_ack(176, 0, 0.001)
+    assert m.phase is Phase.LANDING and m.landing is None
+    m.on_sample(sample(10.0), 0.01)
+    acts = m.on_sample(sample(10.01), 0.02)
+    assert m.landing is not None and any(isinstance(a, Event) and a.name == "planned" for a in acts)
