@@ -68,6 +68,20 @@ def test_bad_input_is_counted_not_raised():
     assert d.rejected == 4
 
 
+def _motor2_lost_imu(fused, af, wq, **kw) -> list:
+    """70 ms of IMU at 100 Hz with motor 2's thrust gone (its lost thrust raises f_z and tilts the vehicle),
+    the outputs held at hover; the detections the fused detector returns."""
+    x2, y2, _ = af.motor(2).pos_frd_m
+    t_lost = af.mass_kg * af.gravity_m_s2 / 4.0
+    ix, iy, _ = af.inertia_diag_kg_m2
+    alpha = (y2 * t_lost / ix, -x2 * t_lost / iy, 0.0)
+    found = []
+    for k in range(1, 8):
+        found += fused.on_imu(0.01 * k, tuple(a * 0.01 * k for a in alpha), (0.0, 0.0, -af.gravity_m_s2 * 0.75), **kw)
+        fused.on_outputs(ActuatorOutputs(0.01 * k, (wq,) * 4))
+    return found
+
+
 def test_fusion_first_source_wins_both_logged():
     af = FRAMES["paper_x"]
     fused = FusedDetector(FailureDetector(SETTINGS.detection, af.motor_speed_max_rad_s), ModelDetector(MODEL, af))
@@ -75,15 +89,7 @@ def test_fusion_first_source_wins_both_logged():
     fused.on_outputs(ActuatorOutputs(0.0, (wq,) * 4))
     first = fused.on_esc_info(EscInfo(0.01, 0, 0b1101, (0, 0, 0, 0)))  # motor 2 offline
     assert [(d.motor, d.source) for d in first] == [(2, "esc_offline")]
-    # then the IMU: motor 2's thrust is gone (its lost thrust raises f_z and tilts the vehicle)
-    x2, y2, _ = af.motor(2).pos_frd_m
-    t_lost = af.mass_kg * af.gravity_m_s2 / 4.0
-    ix, iy, _ = af.inertia_diag_kg_m2
-    alpha = (y2 * t_lost / ix, -x2 * t_lost / iy, 0.0)
-    later = []
-    for k in range(1, 8):
-        later += fused.on_imu(0.01 * k, tuple(a * 0.01 * k for a in alpha), (0.0, 0.0, -af.gravity_m_s2 * 0.75))
-        fused.on_outputs(ActuatorOutputs(0.01 * k, (wq,) * 4))
+    later = _motor2_lost_imu(fused, af, wq)  # then the IMU shows it too
     assert later == []  # already acted on
     assert [(d.motor, d.source) for d in fused.log] == [(2, "esc_offline"), (2, "model")]
 
@@ -128,14 +134,7 @@ def test_near_the_ground_the_model_evidence_is_dropped_so_a_lift_off_is_not_a_lo
     fused = FusedDetector(FailureDetector(SETTINGS.detection, af.motor_speed_max_rad_s), model)
     wq = af.hover_motor_speed_quad_rad_s / af.motor_speed_max_rad_s
     fused.on_outputs(ActuatorOutputs(0.0, (wq,) * 4))
-    x2, y2, _ = af.motor(2).pos_frd_m
-    t_lost = af.mass_kg * af.gravity_m_s2 / 4.0
-    ix, iy, _ = af.inertia_diag_kg_m2
-    alpha = (y2 * t_lost / ix, -x2 * t_lost / iy, 0.0)
-    found = []
-    for k in range(1, 8):
-        found += fused.on_imu(0.01 * k, tuple(a * 0.01 * k for a in alpha), (0.0, 0.0, -af.gravity_m_s2 * 0.75), judge=judge)
-        fused.on_outputs(ActuatorOutputs(0.01 * k, (wq,) * 4))
+    found = _motor2_lost_imu(fused, af, wq, judge=judge)
     if judge:
         assert [d.motor for d in found] == [2]
     else:
