@@ -128,3 +128,16 @@ def test_make_demo_command_lands(tmp_path):
     report = json.loads((tmp_path / "demo.json").read_text())
     assert report["outcome"] == "landed" and report["touchdown_speed_m_s"] <= 0.5
     assert (tmp_path / "fig3.png").exists()
+
+
+def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_name():
+    """README, "PX4 v1.16": `bench/px4_failsafe.py --motors 1,2,3,4 --repeat 5` (the flights need the PX4 SITL and
+    run outside the suite): the script imports and parses as its own process, and a bad motor list is one error."""
+    import sys
+
+    assert "bench/px4_failsafe.py --motors 1,2,3,4 --repeat 5" in README
+    bench = str(ROOT / "bench" / "px4_failsafe.py")
+    ok = subprocess.run([sys.executable, bench, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0 and "--engaged-attitude" in ok.stdout and "--param" in ok.stdout, ok.stderr
+    bad = subprocess.run([sys.executable, bench, "--motors", "1,5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--motors = '1,5'" in bad.stderr and "allowed: motors 1-4" in bad.stderr, bad.stderr
