@@ -29,7 +29,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sitl.px4_run import DDS_DAEMON_CONFIG, Px4Error, Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, free_udp_port  # noqa: E402
+from sitl.px4_run import (  # noqa: E402
+    DDS_DAEMON_CONFIG,
+    Px4Error,
+    Px4Sitl,
+    add_companion_link,
+    find_px4_dir,
+    fly_dds_failure,
+    free_udp_port,
+    mavsdk_takeoff,
+)
 
 
 def truth_rows(px4, since_s: float) -> list:
@@ -138,7 +147,7 @@ def main() -> int:
     try:
         with Px4Sitl(px4_dir, agent=True, params=params, work_dir=Path(args.work_dir) if args.work_dir else None) as px4:
             from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-            from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+            from mavsdk.asyncio.plugins.action import ActionAsync
             from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
             async def connect():
@@ -148,21 +157,6 @@ def main() -> int:
 
             _drone, system = asyncio.run_coroutine_threadsafe(connect(), loop).result(60)
             tel, act = TelemetryAsync(system), ActionAsync(system)
-
-            async def takeoff(alt_m):
-                async for h in tel.subscribe_health():
-                    if h.is_armable and h.is_global_position_ok and h.is_home_position_ok:
-                        break
-                await act.set_takeoff_altitude(alt_m)
-                for attempt in range(40):  # "Arming denied" for a few seconds after boot or a landing
-                    try:
-                        await act.arm()
-                        break
-                    except ActionError:
-                        if attempt == 39:
-                            raise
-                        await asyncio.sleep(0.5)
-                await act.takeoff()
 
             port = free_udp_port()
             add_companion_link(px4, port)
@@ -176,7 +170,7 @@ def main() -> int:
                     t_wall = time.monotonic()
                     name = f"bench-{n}-motor{motor}"
                     try:
-                        r = fly_dds_failure(px4, lambda _n, alt: asyncio.run_coroutine_threadsafe(takeoff(alt), loop).result(120),
+                        r = fly_dds_failure(px4, lambda _n, alt: asyncio.run_coroutine_threadsafe(mavsdk_takeoff(tel, act, alt), loop).result(120),
                                             port, motor, log=lambda *_: None, name=name, config=config)  # fmt: skip
                     except (Px4Error, TimeoutError) as exc:
                         print(json.dumps({"flight": n, "motor": motor, "error": repr(exc)}), flush=True)

@@ -18,6 +18,7 @@ both files when it stops.  MAVSDK talks to the onboard MAVLink link of instance 
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
@@ -341,6 +342,33 @@ def start_dds_daemon(px4: Px4Sitl, port: int, *, name: str, config: Path = DDS_D
     d._thread = threading.Thread(target=d._read, daemon=True)
     d._thread.start()
     return d
+
+
+async def mavsdk_takeoff(tel, act, alt_m: float, *, arm_attempts: int = 40, health_timeout_s: float = 90.0) -> None:
+    """MAVSDK (``TelemetryAsync``, ``ActionAsync``): wait until PX4 is armable with a global and a home position,
+    arm (PX4 says "Arming denied" for a few seconds after boot or a landing: retried every 0.5 s) and take off
+    to ``alt_m``.  The take-off the PX4 tests and ``bench/px4_failsafe.py`` fly."""
+    from contextlib import aclosing
+
+    from mavsdk.asyncio.plugins.action import ActionError
+
+    async def healthy() -> None:
+        async with aclosing(tel.subscribe_health()) as g:
+            async for h in g:
+                if h.is_armable and h.is_global_position_ok and h.is_home_position_ok:
+                    return
+
+    await asyncio.wait_for(healthy(), health_timeout_s)
+    await act.set_takeoff_altitude(alt_m)
+    for attempt in range(arm_attempts):
+        try:
+            await act.arm()
+            break
+        except ActionError:
+            if attempt == arm_attempts - 1:
+                raise
+            await asyncio.sleep(0.5)
+    await act.takeoff()
 
 
 def _sim_wait(px4: Px4Sitl, seconds: float) -> dict:

@@ -12,7 +12,7 @@ import json
 
 import pytest
 
-from sitl.px4_run import Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, free_udp_port
+from sitl.px4_run import Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, free_udp_port, mavsdk_takeoff
 
 PX4_DIR = find_px4_dir()
 if PX4_DIR is None:
@@ -23,7 +23,7 @@ if PX4_DIR is None:
 
 pytestmark = pytest.mark.slow
 
-from .test_px4_sitl import _first, mavsdk_system  # noqa: E402, F401 - the same client fixture, on this module's own PX4
+from .test_px4_sitl import mavsdk_system  # noqa: E402, F401 - the same client fixture, on this module's own PX4
 
 
 @pytest.fixture(scope="module")
@@ -52,25 +52,11 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     motors, seen in HIL_ACTUATOR_CONTROLS), the daemon's EKF2_DELAY_MAX check passed (PX4_PARAMS: 100 ms; the
     SITL default 200 ms crashed every landing, README "PX4 v1.16"), and the landing acceptance: <= 0.5 m/s,
     <= 0.5 m from the site, <= 30 deg at touchdown and upright at rest, all from the physics."""
-    from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+    from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     tel, act = TelemetryAsync(mavsdk_system), ActionAsync(mavsdk_system)
-
-    async def takeoff(alt_m):
-        await _first(tel.subscribe_health, lambda h: h.is_armable and h.is_global_position_ok and h.is_home_position_ok, 90)
-        await act.set_takeoff_altitude(alt_m)
-        for attempt in range(40):  # "Arming denied" for a few seconds after boot or a landing: retry
-            try:
-                await act.arm()
-                break
-            except ActionError:
-                if attempt == 39:
-                    raise
-                await asyncio.sleep(0.5)
-        await act.takeoff()
-
-    r = fly_dds_failure(px4, lambda _name, alt_m: asyncio.run(takeoff(alt_m)), companion_port, motor)
+    r = fly_dds_failure(px4, lambda _name, alt_m: asyncio.run(mavsdk_takeoff(tel, act, alt_m)), companion_port, motor)
     print("PX4 DDS daemon flight:", json.dumps(r))
     assert r["detected_motor"] == motor, r
     assert r["detection_latency_sim_ms"] < 100.0, r

@@ -15,7 +15,7 @@ from contextlib import aclosing
 
 import pytest
 
-from sitl.px4_run import Px4Sitl, find_px4_dir
+from sitl.px4_run import Px4Sitl, find_px4_dir, mavsdk_takeoff
 
 PX4_DIR = find_px4_dir()
 if PX4_DIR is None:
@@ -308,21 +308,10 @@ def _mavsdk(system):
 
 
 async def _takeoff_to_hold(tel, act, altitude_m: float = 5.0) -> None:
-    from mavsdk.asyncio.plugins.action import ActionError
     from mavsdk.asyncio.plugins.telemetry import FlightMode
 
-    await _first(tel.subscribe_health, lambda h: h.is_armable and h.is_global_position_ok and h.is_home_position_ok, 90)
     await _first(tel.subscribe_armed, lambda a: not a, 60)
-    await act.set_takeoff_altitude(altitude_m)
-    for attempt in range(20):  # "Arming denied" for a few seconds after boot or a landing: retry
-        try:
-            await act.arm()
-            break
-        except ActionError:
-            if attempt == 19:
-                raise
-            await asyncio.sleep(0.5)
-    await act.takeoff()
+    await mavsdk_takeoff(tel, act, altitude_m, arm_attempts=20)
     await _first(tel.subscribe_flight_mode, lambda m: m == FlightMode.HOLD, timeout=90.0)
 
 
