@@ -195,6 +195,38 @@ def cmd_envelope(args) -> int:
     return 0
 
 
+def cmd_bound(args) -> int:
+    import json
+
+    from sitl.bound import plot, search
+
+    print(
+        f"searching the best failure transient offline: motor lag {args.tau_ms:g} ms, reaction {args.reaction_ms:g} ms, "
+        f"corrections over the first {args.window_ms:g} ms, {args.generations} generations ..."
+    )
+    try:
+        res = search(
+            args.tau_ms * 1e-3, args.reaction_ms * 1e-3, args.window_ms * 1e-3, args.horizon_s, args.generations, args.seed
+        )
+    except RuntimeError as exc:  # the optional package is missing
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sh, be = res["shipped"], res["best"]
+    print(f"shipped loop: {sh['outcome']}, {sh['altitude_lost_m']:.3f} m of altitude lost, touchdown {sh['touchdown_speed_m_s']:.2f} m/s")
+    print(
+        f"best found:   {be['outcome']}, {be['altitude_lost_m']:.3f} m of altitude lost, touchdown {be['touchdown_speed_m_s']:.2f} m/s "
+        f"({res['flights']} flights, {res['wall_time_s']:.0f} s)"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({k: v for k, v in res.items() if not k.startswith("_")}, indent=1))
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot(res, Path(args.plot))
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def cmd_montecarlo(args) -> int:
     from sitl.montecarlo import main_montecarlo
 
@@ -362,6 +394,16 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--readme", help="rewrite the envelope block in this file (e.g. README.md)")
     sp.add_argument("--resolution-ms", type=float, default=5.0, help="grid step in ms; default 5")
     sp.set_defaults(func=cmd_envelope)
+    sp = sub.add_parser("bound", help="search (CMA-ES) the least altitude any torque sequence loses in the failure transient")
+    sp.add_argument("--tau-ms", type=float, required=True, help="motor time constant, spin-up = spin-down, ms")
+    sp.add_argument("--reaction-ms", type=float, required=True, help="reaction delay (detection + engagement), ms")
+    sp.add_argument("--window-ms", type=float, default=400.0, help="how long from engagement the torque is searched, ms; default 400")
+    sp.add_argument("--horizon-s", type=float, default=2.5, help="sim time over which the sink is judged, s; default 2.5")
+    sp.add_argument("--generations", type=int, default=300, help="CMA-ES generations; default 300 (about 2 minutes)")
+    sp.add_argument("--seed", type=int, default=1, help="CMA-ES seed; default 1")
+    sp.add_argument("--json", help="write the result (both flights' figures and the best corrections) here")
+    sp.add_argument("--plot", help="write the sink and tilt of both flights as a PNG here")
+    sp.set_defaults(func=cmd_bound)
     sp = sub.add_parser("montecarlo", help="survival over drawn failure cases, offline (README, 'Monte Carlo survival')")
     sp.add_argument("--runs", type=int, required=True, help="number of runs")
     sp.add_argument("--seed", type=int, default=0, help="campaign seed; run i draws from SeedSequence(seed, spawn_key=(i,))")

@@ -134,8 +134,12 @@ def landing_descent(site_ned_m, airframe: Airframe, sc: Scenario) -> Line:
     return Line(tuple(site_ned_m), target, duration)
 
 
-def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
-    """Fly ``sc`` offline; return the report dict and the flight record."""
+def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = None) -> tuple[dict, FlightRecord]:
+    """Fly ``sc`` offline; return the report dict and the flight record.
+
+    ``controller_hook(controller)`` returns the controller to fly instead (a wrapper around the
+    scenario's, as ``sitl bound`` uses); ``stop_at_s`` ends the flight at that sim time (the
+    outcome is then ``timeout`` unless it touched down before)."""
     wall0 = time.perf_counter()
     model = sc.load_airframe()
     plant_af = plant_airframe(model, sc)
@@ -144,6 +148,8 @@ def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
     n_sub = int(round(dt_c / sc.physics_dt_s))
     ac = sc.actuation
     controller = make_controller(sc.controller, model, sc.failed_motor, gains, dt_c, ac.loop_delay_s)
+    if controller_hook is not None:
+        controller = controller_hook(controller)
     birotor = model.birotor(sc.failed_motor)
     if sc.plan_source == "daemon":
         lp = sc.daemon_plan(model)
@@ -200,6 +206,8 @@ def run_offline(sc: Scenario) -> tuple[dict, FlightRecord]:
     record = FlightRecord(running_motors=(birotor.plus_motor, birotor.minus_motor), controller=sc.controller)
 
     t_end = full.duration_s + TIMEOUT_MARGIN_S
+    if stop_at_s is not None:
+        t_end = min(t_end, stop_at_s)
     n_steps = int(math.ceil(t_end / dt_c))
     delay_steps = int(round(st.reaction_delay_s / dt_c))
     touchdown: Touchdown | None = None

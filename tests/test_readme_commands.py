@@ -141,3 +141,35 @@ def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_
     assert ok.returncode == 0 and "--engaged-attitude" in ok.stdout and "--param" in ok.stdout, ok.stderr
     bad = subprocess.run([sys.executable, bench, "--motors", "1,5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--motors = '1,5'" in bad.stderr and "allowed: motors 1-4" in bad.stderr, bad.stderr
+
+
+def test_sitl_bound_searches_and_reports(tmp_path):
+    """`sitl bound` (README, "How close to the best"): a short search, its JSON and its plot."""
+    out = tmp_path / "bound.json"
+    png = tmp_path / "bound.png"
+    r = run(
+        str(BIN / "sitl"), "bound", "--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "200",
+        "--generations", "2", "--json", str(out), "--plot", str(png), timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"^shipped loop: landed, 0\.9\d\d m of altitude lost", r.stdout, re.M), r.stdout
+    assert re.search(r"^best found: +\w+, \d\.\d{3} m of altitude lost", r.stdout, re.M), r.stdout
+    res = json.loads(out.read_text())
+    assert res["generations"] == 2 and len(res["best_corrections"]) == 20
+    assert res["best"]["cost_m"] <= res["shipped"]["cost_m"]  # the shipped loop is a candidate, never lost
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--tau-ms", "30", "--reaction-ms", "0"], r"reaction_s = 0\.0: allowed \(0, 0\.5\] s"),
+        (["--tau-ms", "900", "--reaction-ms", "30"], r"tau_s = 0\.9: allowed 0-0\.5 s"),
+        (["--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "2000"], r"window_s = 2\.0: allowed 0\.01 s to horizon_s - 1 s = 1\.5 s"),
+        (["--tau-ms", "30", "--reaction-ms", "30", "--generations", "0"], r"generations = 0: allowed >= 1"),
+    ],
+)
+def test_sitl_bound_refuses_out_of_range_flags(flags, match):
+    r = run(str(BIN / "sitl"), "bound", *flags)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert re.search(match, r.stderr), r.stderr
