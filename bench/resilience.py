@@ -62,6 +62,9 @@ def impaired_run(link: LinkSpec, out: Path, tau_s: float | None = None) -> dict:
     conf = first(evs, "offboard_confirmed")
     return {
         "outcome": report["outcome"],
+        # sim time from the failure: detected, and the first override the vehicle applied (the reaction)
+        "detection_ms": report.get("detection_latency_ms"),
+        "override_in_effect_ms": report.get("override_in_effect_ms"),
         "engage_time_ms": conf["engage_time_ms"] if conf else None,
         "mode_requests": conf["mode_requests"] if conf else None,
         "confirmed_by": conf["by"] if conf else None,

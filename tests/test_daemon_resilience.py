@@ -26,6 +26,7 @@ import tomllib
 import tomli_w
 
 from failsafe.mavlink import PX4_MAIN_MODE, px4_custom_mode
+from failsafe.settings import load_settings
 
 from .sitl_proc import ROOT, free_udp_port
 from .test_daemon_input import DAEMON_CONFIG, DaemonProcess, Vehicle, d
@@ -164,7 +165,7 @@ def test_a_reordered_old_heartbeat_is_not_acted_on(daemon_vehicle):
 def test_every_mode_request_travels_behind_an_override_in_one_datagram(daemon_vehicle):
     """Issue 11: the OFFBOARD request goes with the first override, in the same datagram behind it
     (a datagram arrives whole or not at all, so no link can let the request overtake the stream),
-    each such datagram twice (engage.request_datagrams), and the retries, until the vehicle
+    each such datagram engage.request_datagrams times, and the retries, until the vehicle
     confirms, likewise.  Here the vehicle never confirms (it stays in HOLD)."""
     proc, vehicle = daemon_vehicle
     vehicle.send(vehicle.esc_info_msg(failed_motor=2))
@@ -180,11 +181,14 @@ def test_every_mode_request_travels_behind_an_override_in_one_datagram(daemon_ve
     first_override = next(i for i, g in enumerate(datagrams) if "SET_ACTUATOR_CONTROL_TARGET" in g)
     requests = [i for i, g in enumerate(datagrams) if "COMMAND_LONG:176" in g]
     assert requests and requests[0] == first_override, datagrams[first_override : first_override + 3]  # at once
-    assert datagrams[first_override + 1] == datagrams[first_override]  # the request's datagram twice
+    copies = load_settings(DAEMON_CONFIG).engage.request_datagrams
+    assert copies >= 2
+    for k in range(1, copies):
+        assert datagrams[first_override + k] == datagrams[first_override]  # the request's datagram, every copy
     for i in requests:
         g = datagrams[i]
         assert g.index("SET_ACTUATOR_CONTROL_TARGET") < g.index("COMMAND_LONG:176"), g
-    assert len(requests) >= 2 * 10, len(requests)  # retried about every 10 ms sample over 0.3 s, two copies each
+    assert len(requests) >= copies * 10, len(requests)  # retried about every 10 ms sample over 0.3 s, every copy
     proc.wait_event("engaging")
 
 
