@@ -12,6 +12,9 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test,dask,analysis]'
+	# an editable install writes no bytecode: without it every daemon restart compiles the
+	# 1.8 MB MAVLink dialect again (README, "On a companion computer")
+	$(BIN)/python -m compileall -q failsafe sitl
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -10,6 +10,7 @@ dialect's regeneration check in ``test_mavlink_dialect.py``.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -173,3 +174,17 @@ def test_sitl_bound_refuses_out_of_range_flags(flags, match):
     r = run(str(BIN / "sitl"), "bound", *flags)
     assert r.returncode == 2, r.stdout + r.stderr
     assert re.search(match, r.stderr), r.stderr
+
+
+def test_the_install_leaves_the_mavlink_dialect_compiled():
+    """`make` byte-compiles the editable install (README, "On a companion computer"): without
+    the bytecode every daemon restart compiles the 1.8 MB dialect again before it can fly."""
+    import importlib.util
+
+    import failsafe.mavlink.birotor as dialect
+
+    src = dialect.__file__
+    pyc = importlib.util.cache_from_source(src)
+    assert (ROOT / "Makefile").read_text().count("compileall -q failsafe") == 1
+    assert os.path.exists(pyc), f"{pyc} missing: run .venv/bin/python -m compileall -q failsafe"
+    assert os.stat(pyc).st_mtime >= os.stat(src).st_mtime - 1.0
