@@ -119,6 +119,8 @@ def search(
         raise ValueError(f"reaction_s = {reaction_s}: allowed (0, 0.5] s (at 0 there is no transient)")
     if not 0.01 <= window_s <= horizon_s - 1.0:
         raise ValueError(f"window_s = {window_s}: allowed 0.01 s to horizon_s - 1 s = {horizon_s - 1.0:g} s")
+    if not 0.0 < sigma <= 1.0:
+        raise ValueError(f"sigma = {sigma}: allowed (0, 1] (a fraction of wmax^2)")
     if generations < 1:
         raise ValueError(f"generations = {generations}: allowed >= 1")
     sc = transient_scenario(tau_s, reaction_s)
@@ -156,6 +158,7 @@ def search(
         "generations": int(es.countiter),
         "flights": rollouts,
         "seed": seed,
+        "sigma": sigma,
         "wall_time_s": time.perf_counter() - wall0,
         "shipped": {
             "cost_m": base_cost,

@@ -206,7 +206,13 @@ def cmd_bound(args) -> int:
     )
     try:
         res = search(
-            args.tau_ms * 1e-3, args.reaction_ms * 1e-3, args.window_ms * 1e-3, args.horizon_s, args.generations, args.seed
+            args.tau_ms * 1e-3,
+            args.reaction_ms * 1e-3,
+            args.window_ms * 1e-3,
+            args.horizon_s,
+            args.generations,
+            args.seed,
+            args.sigma,
         )
     except RuntimeError as exc:  # the optional package is missing
         print(f"error: {exc}", file=sys.stderr)
@@ -401,6 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--horizon-s", type=float, default=2.5, help="sim time over which the sink is judged, s; default 2.5")
     sp.add_argument("--generations", type=int, default=300, help="CMA-ES generations; default 300 (about 2 minutes)")
     sp.add_argument("--seed", type=int, default=1, help="CMA-ES seed; default 1")
+    sp.add_argument(
+        "--sigma", type=float, default=0.3, help="CMA-ES initial step, a fraction of wmax^2; default 0.3 (0.05 searches closer to the loop)"
+    )
     sp.add_argument("--json", help="write the result (both flights' figures and the best corrections) here")
     sp.add_argument("--plot", help="write the sink and tilt of both flights as a PNG here")
     sp.set_defaults(func=cmd_bound)

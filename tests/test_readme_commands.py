@@ -168,6 +168,7 @@ def test_sitl_bound_searches_and_reports(tmp_path):
         (["--tau-ms", "900", "--reaction-ms", "30"], r"tau_s = 0\.9: allowed 0-0\.5 s"),
         (["--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "2000"], r"window_s = 2\.0: allowed 0\.01 s to horizon_s - 1 s = 1\.5 s"),
         (["--tau-ms", "30", "--reaction-ms", "30", "--generations", "0"], r"generations = 0: allowed >= 1"),
+        (["--tau-ms", "30", "--reaction-ms", "30", "--sigma", "0"], r"sigma = 0\.0: allowed \(0, 1\]"),
     ],
 )
 def test_sitl_bound_refuses_out_of_range_flags(flags, match):
