@@ -314,6 +314,13 @@ def cmd_run(args) -> int:
             binds[link] = parse_host_port(b, f"--{link}-bind", allow_zero=True)
         if r:
             remotes[link] = parse_host_port(r, f"--{link}-remote")
+    # A Ctrl-C while the server is built (numba loads its kernels through llvmlite there) is held
+    # and honoured once it is built: raised inside llvmlite it was once swallowed, and the
+    # process served on (CI, a SIGINT 0.3 s after exec)
+    import signal
+
+    held: list[int] = []
+    old_int = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
     try:
         server = Server(
             cfg,
@@ -328,6 +335,12 @@ def cmd_run(args) -> int:
     except PortInUseError as exc:
         print(f"error: {exc.strerror}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+    if held:
+        server.close()
+        print("sitl: interrupted (SIGINT)", file=sys.stderr)
+        return 130
     try:
         server.run()
         if server.stop_reason == "SIGINT":

@@ -317,6 +317,42 @@ def quiet_mavsdk() -> None:
 SETTLE_WINDOW_S = 1.0  # s wall of telemetry a settled hover is judged on (noise averages out)
 
 
+def run_keeping_sigint(coro):
+    """``asyncio.run(coro)``, except that a Ctrl-C always ends it with KeyboardInterrupt.
+
+    asyncio's own SIGINT handling cancels the main task and raises KeyboardInterrupt only if
+    the task ends cancelled; a library that swallows the cancellation (MAVSDK's streams)
+    lets the run finish normally and the Ctrl-C is lost (CI: a loopback scenario flew on to
+    the end and exited 0).  Here the handler records the signal, cancels the task, and the
+    record is checked whatever the task did."""
+    hit: list[int] = []
+    with asyncio.Runner() as runner:
+        loop = runner.get_loop()
+        task: list[asyncio.Task] = []
+
+        async def main():
+            task.append(asyncio.current_task())
+            return await coro
+
+        def on_sigint(signum, _frame):
+            hit.append(signum)
+            if task:
+                loop.call_soon_threadsafe(task[0].cancel)
+
+        old = signal.signal(signal.SIGINT, on_sigint)  # not the default: the Runner installs none of its own
+        try:
+            result = runner.run(main())
+        except asyncio.CancelledError:
+            if hit:
+                raise KeyboardInterrupt from None
+            raise
+        finally:
+            signal.signal(signal.SIGINT, old)
+    if hit:
+        raise KeyboardInterrupt
+    return result
+
+
 async def fly_up(url: str, altitude_m: float, settle_s: float, timeout_s: float, progress, held=None) -> None:
     """Arm and take off through MAVSDK to ``altitude_m`` above home, then disconnect once the
     hover is settled: when ``held()`` says the SITL has stopped its clock for the injection
@@ -419,7 +455,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
             time.sleep(0.05)
         if lb.start == "ground":
             held = (lambda: _log_has(out / "sitl.log", HOLD_LINE)) if lockstep else None
-            asyncio.run(
+            run_keeping_sigint(
                 fly_up(f"udpin://127.0.0.1:{ports.gcs_client}", lb.takeoff_altitude_m, lb.settle_s, lb.timeout_s, progress, held)
             )
             r = subprocess.run([str(BIN / "failsafe"), "inject", "--motor", str(sc.failed_motor), "--kind", "off",

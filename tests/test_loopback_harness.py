@@ -142,3 +142,31 @@ def test_the_uncontrolled_angle_is_unwrapped_in_the_plot():
     (y,) = [v for name, _, v, _ in fig3_panels(rec) if name == "uncontrolled_angle"]
     assert np.max(np.abs(np.diff(y))) < 2.0  # no 360 deg jump
     assert y[-1] == pytest.approx(210.0)
+
+
+def test_a_ctrl_c_is_kept_even_when_the_coroutine_swallows_the_cancellation():
+    """sitl.loopback.run_keeping_sigint: MAVSDK's streams can swallow the task's cancellation, and
+    plain asyncio.run then returns normally and the Ctrl-C is lost (seen in CI)."""
+    import asyncio
+    import os
+    import signal
+
+    from sitl.loopback import run_keeping_sigint
+
+    async def swallowing():
+        asyncio.get_running_loop().call_later(0.05, os.kill, os.getpid(), signal.SIGINT)
+        try:
+            await asyncio.sleep(5.0)
+        except asyncio.CancelledError:
+            pass  # what a library may do
+        return "finished"
+
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        run_keeping_sigint(swallowing())
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
+
+    async def plain():
+        return 42
+
+    assert run_keeping_sigint(plain()) == 42
