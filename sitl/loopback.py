@@ -321,9 +321,9 @@ def run_keeping_sigint(coro):
     """``asyncio.run(coro)``, except that a Ctrl-C always ends it with KeyboardInterrupt.
 
     asyncio's own SIGINT handling cancels the main task and raises KeyboardInterrupt only if
-    the task ends cancelled; a library that swallows the cancellation (MAVSDK's streams)
-    lets the run finish normally and the Ctrl-C is lost (CI: a loopback scenario flew on to
-    the end and exited 0).  Here the handler records the signal, cancels the task, and the
+    the task ends cancelled; a coroutine that swallows the cancellation (any library under
+    it may) lets the run finish normally and the Ctrl-C is lost.  That is the likely cause of
+    a CI run in which a loopback scenario flew on to the end after a Ctrl-C and exited 0.  Here the handler records the signal, cancels the task, and the
     record is checked whatever the task did."""
     hit: list[int] = []
     with asyncio.Runner() as runner:
