@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from failsafe.config import ConfigError
@@ -273,7 +275,26 @@ def _positive(name: str, lo: float, hi: float, text: str) -> float:
     return v
 
 
-def cmd_run(args) -> int:
+@contextmanager
+def sigint_held():
+    """Hold a Ctrl-C for the block and raise KeyboardInterrupt when it ends.
+
+    Importing numba and loading its kernels runs llvmlite code with ``__del__`` finalizers; a
+    KeyboardInterrupt raised inside one is printed and discarded, and the process then went on
+    (CI: ``sitl run`` served for 60 s after a SIGINT 0.3 s after exec).  Held, the signal
+    can only take effect between statements of ours."""
+    held: list[int] = []
+    old = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if held:
+        raise KeyboardInterrupt
+
+
+def _make_server(args):
+    """The ``sitl run`` server from the flags (or an exit status when it cannot be built)."""
     import logging
 
     from failsafe.mavlink import PortInUseError, parse_host_port
@@ -314,15 +335,8 @@ def cmd_run(args) -> int:
             binds[link] = parse_host_port(b, f"--{link}-bind", allow_zero=True)
         if r:
             remotes[link] = parse_host_port(r, f"--{link}-remote")
-    # A Ctrl-C while the server is built (numba loads its kernels through llvmlite there) is held
-    # and honoured once it is built: raised inside llvmlite it was once swallowed, and the
-    # process served on (CI, a SIGINT 0.3 s after exec)
-    import signal
-
-    held: list[int] = []
-    old_int = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
     try:
-        server = Server(
+        return Server(
             cfg,
             lockstep=args.lockstep,
             speed=speed,
@@ -335,12 +349,13 @@ def cmd_run(args) -> int:
     except PortInUseError as exc:
         print(f"error: {exc.strerror}", file=sys.stderr)
         return 2
-    finally:
-        signal.signal(signal.SIGINT, old_int)
-    if held:
-        server.close()
-        print("sitl: interrupted (SIGINT)", file=sys.stderr)
-        return 130
+
+
+def cmd_run(args) -> int:
+    with sigint_held():  # the imports and the build load numba's kernels (see sigint_held)
+        server = _make_server(args)
+    if isinstance(server, int):
+        return server
     try:
         server.run()
         if server.stop_reason == "SIGINT":
@@ -479,10 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from failsafe.cli import closed_pipe
-
     try:
-        args = build_parser().parse_args(argv)
+        with sigint_held():  # build_parser imports the controllers and the physics (numba)
+            args = build_parser().parse_args(argv)
         rc = args.func(args)
         sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit flush
         return rc
@@ -493,6 +507,8 @@ def main(argv=None) -> int:
         print(f"error: {exc.filename or exc}: no such file", file=sys.stderr)
         return 1
     except BrokenPipeError:
+        from failsafe.cli import closed_pipe
+
         return closed_pipe("sitl")
     except KeyboardInterrupt:  # child processes are stopped by the finally blocks on the way out
         print("sitl: interrupted (SIGINT)", file=sys.stderr)
