@@ -279,10 +279,14 @@ def _positive(name: str, lo: float, hi: float, text: str) -> float:
 def sigint_held():
     """Hold a Ctrl-C for the block and raise KeyboardInterrupt when it ends.
 
-    Importing numba and loading its kernels runs llvmlite code with ``__del__`` finalizers; a
-    KeyboardInterrupt raised inside one is printed and discarded, and the process then went on
-    (CI: ``sitl run`` served for 60 s after a SIGINT 0.3 s after exec).  Held, the signal
-    can only take effect between statements of ours."""
+    Importing numba and loading its kernels runs llvmlite code: a KeyboardInterrupt raised in
+    there ended once with an llvmlite traceback (``'PassBuilder' object has no attribute
+    '_as_parameter_'``) instead of the one line.  Held, it is raised between our statements.
+    A SIGINT that the process inherited as ignored (started with ``&`` from a script) stays
+    ignored."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        yield
+        return
     held: list[int] = []
     old = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
     try:
@@ -352,7 +356,7 @@ def _make_server(args):
 
 
 def cmd_run(args) -> int:
-    with sigint_held():  # the imports and the build load numba's kernels (see sigint_held)
+    with sigint_held():  # the build loads numba's kernels (see sigint_held)
         server = _make_server(args)
     if isinstance(server, int):
         return server

@@ -322,9 +322,11 @@ def run_keeping_sigint(coro):
 
     asyncio's own SIGINT handling cancels the main task and raises KeyboardInterrupt only if
     the task ends cancelled; a coroutine that swallows the cancellation (any library under
-    it may) lets the run finish normally and the Ctrl-C is lost.  That is the likely cause of
-    a CI run in which a loopback scenario flew on to the end after a Ctrl-C and exited 0.  Here the handler records the signal, cancels the task, and the
-    record is checked whatever the task did."""
+    it may) lets the run finish normally and the Ctrl-C is lost (tests/test_loopback_harness.py
+    shows it).  Here the handler records the signal, cancels the task, and the record is
+    checked whatever the task did.  A SIGINT inherited as ignored stays ignored."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        return asyncio.run(coro)
     hit: list[int] = []
     with asyncio.Runner() as runner:
         loop = runner.get_loop()

@@ -161,10 +161,13 @@ def test_a_ctrl_c_is_kept_even_when_the_coroutine_swallows_the_cancellation():
             pass  # what a library may do
         return "finished"
 
-    before = signal.getsignal(signal.SIGINT)
-    with pytest.raises(KeyboardInterrupt):
-        run_keeping_sigint(swallowing())
-    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # as at a terminal, whatever ran pytest
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_keeping_sigint(swallowing())
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    finally:
+        signal.signal(signal.SIGINT, before)
 
     async def plain():
         return 42

@@ -449,11 +449,19 @@ def test_mavsdk_gets_value_out_of_range_for_a_refused_param():
 
 
 # ---- clean exits and progress ---------------------------------------------------------------------
+def ctrl_c_as_at_a_terminal():
+    """In the child before exec: SIGINT as a terminal leaves it.  A test run started in the
+    background of a non-interactive shell (``cmd &``) inherits SIGINT ignored, and Python then
+    keeps ignoring it, as it should (this made these tests fail in such a run)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("delay_s", [0.3, 2.5])
 def test_ctrl_c_in_sitl_run_is_one_line_and_exit_130(delay_s):
     """Early (during the imports) or while it serves: one line on stderr, exit 130, no traceback."""
     p = subprocess.Popen([str(BIN / "sitl"), "run", "--onboard-bind", "127.0.0.1:0", "--gcs-bind", "127.0.0.1:0"], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=ctrl_c_as_at_a_terminal)  # fmt: skip
     try:
         time.sleep(delay_s)
         p.send_signal(signal.SIGINT)
@@ -484,7 +492,8 @@ def test_ctrl_c_in_sitl_scenario_stops_the_children(tmp_path):
     """Ctrl-C in a loopback scenario while MAVSDK takes off: one line, exit 130, sitl and failsafe stopped."""
     work = tmp_path / "work"
     p = subprocess.Popen([str(BIN / "sitl"), "scenario", "config/scenarios/hover_failure.toml", "--work-dir", str(work)],
-                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=ctrl_c_as_at_a_terminal)  # fmt: skip
     try:
         end = time.monotonic() + 60
         while not (work / "failsafe.jsonl").exists() or '"started"' not in (work / "failsafe.jsonl").read_text():
