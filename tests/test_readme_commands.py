@@ -189,3 +189,22 @@ def test_the_install_leaves_the_mavlink_dialect_compiled():
     assert (ROOT / "Makefile").read_text().count("compileall -q failsafe") == 1
     assert os.path.exists(pyc), f"{pyc} missing: run .venv/bin/python -m compileall -q failsafe"
     assert os.stat(pyc).st_mtime >= os.stat(src).st_mtime - 1.0
+
+
+@pytest.mark.slow
+def test_bench_resilience_flies_one_lossy_landing_as_a_fresh_process(tmp_path):
+    """README, "Lossy links": `bench/resilience.py` runs the issue-11 cases; one 20 % loss run here, in
+    real time with the real processes and the relay (about 30 s), and an unknown case refused."""
+    import sys
+
+    assert "bench/resilience.py" in README
+    bench = str(ROOT / "bench" / "resilience.py")
+    bad = subprocess.run([sys.executable, bench, "jitter"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "invalid choice: 'jitter'" in bad.stderr, bad.stderr
+    rec = tmp_path / "runs.jsonl"
+    r = subprocess.run([sys.executable, bench, "loss", "--loss", "0.2", "--runs", "1", "--json", str(rec)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "20% loss both ways: landed 1 of 1" in r.stdout, r.stdout
+    row = json.loads(rec.read_text().splitlines()[0])
+    assert row["outcome"] == "landed" and row["override_in_effect_ms"] <= 60.0, row
