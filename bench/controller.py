@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from failsafe.controllers import REGISTRY, VehicleState, make_controller
-from sitl.physics import Plant, State
-from sitl.scenario import load_scenario
+from failsafe.control.controllers import REGISTRY, VehicleState, make_controller
+from sitl.harness.scenario import load_scenario
+from sitl.model.physics import Plant, State
 
 ROOT = Path(__file__).resolve().parents[1]
 GYRO = {"paper_pid": "paper", "reduced_attitude": "physical"}

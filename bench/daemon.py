@@ -32,7 +32,7 @@ import numpy as np
 
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
-from sitl.loopback import free_ports
+from sitl.harness.loopback import free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -183,8 +183,8 @@ def cpu_s(pid: int) -> float:
 
 def lockstep_rtf() -> str:
     """Full chain in lockstep: the SITL waits for the daemon's answer to every sample."""
-    from sitl.loopback import run_loopback
-    from sitl.scenario import load_scenario
+    from sitl.harness.loopback import run_loopback
+    from sitl.harness.scenario import load_scenario
 
     sc = load_scenario(ROOT / "config" / "scenarios" / "hover_failure.toml")
     with tempfile.TemporaryDirectory() as tmp:
@@ -196,8 +196,8 @@ def lockstep_rtf() -> str:
 
 
 def planning_ms() -> dict[str, tuple[float, float]]:
-    from failsafe.landing import plan_landing
-    from failsafe.settings import load_settings
+    from failsafe.core.landing import plan_landing
+    from failsafe.core.settings import load_settings
 
     s = load_settings(ROOT / "config" / "failsafe.toml")
     cases = {"hover": ((0.0, 0.0, -5.0), (0.0, 0.0, 0.0)), "forward 3 m/s": ((0.0, 0.0, -5.0), (3.0, 0.0, 0.0)),

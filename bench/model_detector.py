@@ -1,6 +1,6 @@
 """Acceptance figures of the model-based detector (issue 10), offline.
 
-100 failure cases at 100 Hz and again at 250 Hz IMU (float32, noisy: sitl/detection.py):
+100 failure cases at 100 Hz and again at 250 Hz IMU (float32, noisy: sitl/analysis/detector_study.py):
 a third in hover, a third in forward flight at 2-10 m/s, a third hovering in 5 m/s wind
 with 1.5 m/s gusts; a random motor of a random frame ('+' paper.toml or X paper_x.toml),
 motor off (coasting down) or propeller lost, and a plant that differs from the detector's
@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from failsafe.airframe import load_airframe
-from failsafe.settings import load_settings
-from sitl.config import load_sitl_config
-from sitl.detection import Flight, failure_case, healthy_flight
+from failsafe.core.settings import load_settings
+from failsafe.model.airframe import load_airframe
+from sitl.analysis.detector_study import Flight, failure_case, healthy_flight
+from sitl.model.config import load_sitl_config
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -18,7 +18,7 @@ import os
 import time
 from pathlib import Path
 
-from sitl.montecarlo import build_report, campaign
+from sitl.analysis.montecarlo import build_report, campaign
 
 
 def main(argv=None) -> int:

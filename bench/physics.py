@@ -4,7 +4,7 @@ Runs, in the same process and over the same simulated duration:
   * our model-(1) plant stepped one physics step per call (what a 1 kHz loop does),
   * our plant stepped in 10-step batches with the command held (the SITL's and the
     offline runner's zero-order hold at a 10 ms control period),
-  * the pure dataclass API ``sitl.physics.step``,
+  * the pure dataclass API ``sitl.model.physics.step``,
   * RotorPy's ``Multirotor`` (the `bench` extra) with the same airframe, stepped with
     motor-speed commands at 1 kHz,
 and prints the ratio between ours and RotorPy.  Both use a 20 ms motor time constant,
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from failsafe.airframe import load_airframe
-from sitl.physics import Plant, State, step
+from failsafe.model.airframe import load_airframe
+from sitl.model.physics import Plant, State, step
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 5.0

@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sitl.px4_run import (  # noqa: E402
+from sitl.harness.px4 import (  # noqa: E402
     DDS_DAEMON_CONFIG,
     Px4Error,
     Px4Sitl,
@@ -56,7 +56,7 @@ def ekf2_z_axis_error_deg(tlog: Path, truth: list, t0_s: float, t1_s: float) -> 
     import numpy as np
     from scipy.spatial.transform import Rotation, Slerp
 
-    from failsafe.tlog import read_tlog
+    from failsafe.daemon.tlog import read_tlog
 
     tt = np.array([r[0] for r in truth])
     if len(tt) < 2:

@@ -26,9 +26,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sitl.loopback import EventTail, run_loopback  # noqa: E402
-from sitl.relay import Impairment  # noqa: E402
-from sitl.scenario import LinkSpec, load_scenario  # noqa: E402
+from sitl.harness.loopback import EventTail, run_loopback  # noqa: E402
+from sitl.harness.relay import Impairment  # noqa: E402
+from sitl.harness.scenario import LinkSpec, load_scenario  # noqa: E402
 
 SCENARIO = ROOT / "config" / "scenarios" / "hover_failure.toml"
 
@@ -89,7 +89,7 @@ def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
     import subprocess
     from contextlib import ExitStack
 
-    from sitl.loopback import BIN, Ports, Processes, failsafe_config, fly_up, relay_argv, sitl_config
+    from sitl.harness.loopback import BIN, Ports, Processes, failsafe_config, fly_up, relay_argv, sitl_config
 
     sc = with_link(load_scenario(SCENARIO), LinkSpec(seed=seed))
     lb = sc.loopback
@@ -180,7 +180,7 @@ def blackout_cost(out: Path) -> dict:
     reference from the daemon's flight log, interpolated across the gap)."""
     import numpy as np
 
-    from failsafe.flightlog import IDX, ctrl_rows
+    from failsafe.tools.logs import IDX, ctrl_rows
 
     evs = events(out)
     planned = first(evs, "planned")
@@ -189,7 +189,7 @@ def blackout_cost(out: Path) -> dict:
         return {}
     resumed = next((e for e in evs if e["event"] == "telemetry_resumed" and e["time_s"] >= stale["sim_time_s"]), None)
     truth = np.load(out / "truth.npy")
-    rows = np.array(ctrl_rows(out / "failsafe.tlog"))
+    rows = np.array(ctrl_rows(out / "failsafe.daemon.tlog"))
     t_ref, z_ref = rows[:, IDX["time_s"]], rows[:, IDX["ref_d_m"]]
     t0 = stale["sim_time_s"]
     t1 = (resumed["time_s"] if resumed else t0) + 2.0

@@ -47,7 +47,7 @@ def run_sitl(extra: list[str], sim_s: float) -> dict:
         cmd = [
             sys.executable,
             "-m",
-            "sitl.cli",
+            "sitl",
             "run",
             "--start",
             "config/starts/hover.toml",

@@ -10,7 +10,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from failsafe.config import ConfigError
+from failsafe.model.specs import ConfigError
 
 # The controllers and the physics (numpy, scipy, numba) are imported inside main(), so that
 # Ctrl-C during the imports ends with one line too.
@@ -86,15 +86,15 @@ def write_report(report: dict, path: str | Path) -> None:
 
 
 def cmd_scenario(args) -> int:
-    from failsafe.record import flight_title, plot_fig3
-    from sitl.offline import run_offline
-    from sitl.scenario import load_scenario
+    from failsafe.model.record import flight_title, plot_fig3
+    from sitl.harness.offline import run_offline
+    from sitl.harness.scenario import load_scenario
 
     sc = load_scenario(args.file).with_overrides(controller=args.controller, gyroscopics=args.gyroscopics, seed=args.seed)
     if args.offline:
         report, record = run_offline(sc)
     else:
-        from sitl.loopback import LoopbackError, run_loopback
+        from sitl.harness.loopback import LoopbackError, run_loopback
 
         work = Path(args.work_dir) if args.work_dir else Path("out") / "loopback" / f"{sc.name}-{sc.controller}-{sc.gyroscopics}"
         try:
@@ -117,8 +117,8 @@ def cmd_min_altitude(args) -> int:
     """Bisection over the hover altitude of a ground-start loopback scenario."""
     import dataclasses
 
-    from sitl.loopback import LoopbackError, run_loopback
-    from sitl.scenario import load_scenario
+    from sitl.harness.loopback import LoopbackError, run_loopback
+    from sitl.harness.scenario import load_scenario
 
     sc = load_scenario(args.file).with_overrides(controller=args.controller, gyroscopics=args.gyroscopics, seed=args.seed)
     if sc.loopback is None or sc.loopback.start != "ground":
@@ -169,7 +169,7 @@ def cmd_min_altitude(args) -> int:
 
 
 def cmd_table(args) -> int:
-    from sitl.table import build_table, replace_block
+    from sitl.analysis.table import build_table, replace_block
 
     paths = sorted(Path(args.scenarios).glob("*.toml"))
     if not paths:
@@ -186,7 +186,7 @@ def cmd_table(args) -> int:
 
 
 def cmd_envelope(args) -> int:
-    from sitl.envelope import build_envelope, write_readme
+    from sitl.analysis.envelope import build_envelope, write_readme
 
     print("scanning the failure-transient envelope offline (motor lag x reaction delay x loop delay) ...")
     block = build_envelope(resolution_s=args.resolution_ms * 1e-3)
@@ -200,7 +200,7 @@ def cmd_envelope(args) -> int:
 def cmd_bound(args) -> int:
     import json
 
-    from sitl.bound import plot, search
+    from sitl.analysis.bound import plot, search
 
     print(
         f"searching the best failure transient offline: motor lag {args.tau_ms:g} ms, reaction {args.reaction_ms:g} ms, "
@@ -236,7 +236,7 @@ def cmd_bound(args) -> int:
 
 
 def cmd_montecarlo(args) -> int:
-    from sitl.montecarlo import main_montecarlo
+    from sitl.analysis.montecarlo import main_montecarlo
 
     if not 1 <= args.runs <= 10_000_000:
         raise ConfigError("--runs", "runs", args.runs, "1..10000000", "is out of range")
@@ -302,8 +302,8 @@ def _make_server(args):
     import logging
 
     from failsafe.mavlink import PortInUseError, parse_host_port
-    from sitl.config import load_sitl_config, load_start, with_param
-    from sitl.server import Server
+    from sitl.model.config import load_sitl_config, load_start, with_param
+    from sitl.vehicle.server import Server
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s sitl %(levelname)s %(message)s")
     cfg = load_sitl_config(args.config or DEFAULT_SITL_CONFIG)
@@ -379,7 +379,7 @@ def cmd_run(args) -> int:
 
 def cmd_relay(args) -> int:
     from failsafe.mavlink import parse_host_port
-    from sitl.relay import parse_impairment, relay_main
+    from sitl.harness.relay import parse_impairment, relay_main
 
     listen = parse_host_port(args.listen, "--listen")
     target = parse_host_port(args.target, "--target")
@@ -394,8 +394,8 @@ def cmd_relay(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from failsafe.controllers import REGISTRY
-    from sitl.physics import GYROSCOPICS
+    from failsafe.control.controllers import REGISTRY
+    from sitl.model.physics import GYROSCOPICS
 
     ap = argparse.ArgumentParser(prog="sitl", description="Birotor failsafe SITL: vehicle simulation and scenario runs.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -472,11 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
         rp.add_argument(f"--{link}-bind", metavar="HOST:PORT", help=f"{link} link: local address to bind (port 0: any free)")
         rp.add_argument(f"--{link}-remote", metavar="HOST:PORT", help=f"{link} link: where telemetry goes")
     rp.set_defaults(func=cmd_run)
-    from sitl.ardupilot_run import add_cli as add_ardupilot_cli
+    from sitl.harness.ardupilot import add_cli as add_ardupilot_cli
 
     add_ardupilot_cli(sub)  # ardupilot-json (the JSON physics backend) and ardupilot-fly (the healthy demo)
-    from sitl.px4_run import add_cli as add_px4_run_cli
-    from sitl.px4_sim import add_cli as add_px4_cli
+    from sitl.backends.px4_hil import add_cli as add_px4_cli
+    from sitl.harness.px4 import add_cli as add_px4_run_cli
 
     add_px4_cli(sub)  # px4-sim: our physics as PX4 SITL's simulator_mavlink peer
     add_px4_run_cli(sub)  # px4-run: the real PX4 SITL (+ agent) on it
@@ -511,13 +511,10 @@ def main(argv=None) -> int:
         print(f"error: {exc.filename or exc}: no such file", file=sys.stderr)
         return 1
     except BrokenPipeError:
-        from failsafe.cli import closed_pipe
+        from failsafe.tools.cli import closed_pipe
 
         return closed_pipe("sitl")
     except KeyboardInterrupt:  # child processes are stopped by the finally blocks on the way out
         print("sitl: interrupted (SIGINT)", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

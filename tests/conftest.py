@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from failsafe.airframe import load_airframe
+from failsafe.model.airframe import load_airframe
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config"

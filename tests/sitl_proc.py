@@ -56,7 +56,7 @@ class SitlProcess:
         self.cmd = [
             sys.executable,
             "-m",
-            "sitl.cli",
+            "sitl",
             "run",
             "--config",
             str(config),

@@ -1,6 +1,6 @@
 """Issue 8: the birotor loop designed for lagging rotors and a late loop, the thrust law,
 and landings from real flight states.  Offline runs: the physics, planner and controller
-in one process (``sitl.offline``), with the motor lag and the delays of ``[actuation]``."""
+in one process (``sitl.harness.offline``), with the motor lag and the delays of ``[actuation]``."""
 
 from __future__ import annotations
 
@@ -14,12 +14,12 @@ from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 
-from failsafe import design as D
-from failsafe.airframe import load_airframe
-from failsafe.controllers import VehicleState, load_gains, make_controller
-from failsafe.planner import Sample
-from sitl.offline import run_offline
-from sitl.scenario import ActuationSpec, load_scenario
+from failsafe.control import design as D
+from failsafe.control.controllers import VehicleState, load_gains, make_controller
+from failsafe.control.planner import Sample
+from failsafe.model.airframe import load_airframe
+from sitl.harness.offline import run_offline
+from sitl.harness.scenario import ActuationSpec, load_scenario
 
 from .conftest import CONFIG
 

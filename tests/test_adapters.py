@@ -15,13 +15,13 @@ import tomli_w
 from failsafe.adapters import make_adapter, name_for_heartbeat
 from failsafe.adapters.ardupilot import ARDUCOPTER_MODE_BASE, ArduPilotAdapter
 from failsafe.adapters.px4_mavlink import Px4MavlinkAdapter
-from failsafe.config import ConfigError
-from failsafe.link import Codec, Imu, Status, Text
-from failsafe.machine import COMPANION_MODE
+from failsafe.core.machine import COMPANION_MODE
+from failsafe.core.settings import load_settings
+from failsafe.core.telemetry import ActuatorOutputs, EscStatus
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
-from failsafe.settings import load_settings
-from failsafe.telemetry import ActuatorOutputs, EscStatus
+from failsafe.mavlink.codec import Codec, Imu, Status, Text
+from failsafe.model.specs import ConfigError
 
 from .sitl_proc import ROOT, free_udp_port
 from .test_daemon_input import DaemonProcess

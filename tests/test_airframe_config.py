@@ -3,8 +3,8 @@ import tomllib
 
 import pytest
 
-from failsafe.airframe import Airframe, load_airframe
-from failsafe.config import ConfigError, from_dict
+from failsafe.model.airframe import Airframe, load_airframe
+from failsafe.model.specs import ConfigError, from_dict
 
 from .conftest import CONFIG
 

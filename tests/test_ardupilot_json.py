@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from failsafe.config import ConfigError
-from sitl.ardupilot_json import (
+from failsafe.model.specs import ConfigError
+from sitl.backends.ardupilot_json import (
     PACKET_16,
     PACKET_32,
     JsonPhysics,
@@ -30,7 +30,7 @@ from sitl.ardupilot_json import (
     parse_servo_packet,
     servo_to_motor_map,
 )
-from sitl.config import NoiseConfig
+from sitl.model.config import NoiseConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 PARM = ROOT / "config" / "ardupilot" / "birotor_quad.parm"
@@ -216,7 +216,7 @@ def test_backend_process_answers_lockstep_and_control(tmp_path):
         ctrl_port = s.getsockname()[1]
     log = open(tmp_path / "backend.log", "w")  # noqa: SIM115
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl.cli", "ardupilot-json", "--port", str(port), "--control", f"127.0.0.1:{ctrl_port}"],
+        [sys.executable, "-m", "sitl", "ardupilot-json", "--port", str(port), "--control", f"127.0.0.1:{ctrl_port}"],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
     )  # fmt: skip
     try:

@@ -1,4 +1,4 @@
-"""sitl.bound: the search's corrected controller is the shipped loop at zero correction."""
+"""sitl.analysis.bound: the search's corrected controller is the shipped loop at zero correction."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from sitl.bound import fly, transient_scenario
-from sitl.offline import run_offline
+from sitl.analysis.bound import fly, transient_scenario
+from sitl.harness.offline import run_offline
 
 
 def test_zero_correction_flies_exactly_the_shipped_loop():

@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from failsafe.airframe import load_airframe
-from failsafe.controllers import load_gains
-from failsafe.controllers.base import VehicleState
-from failsafe.detector import FailureDetector
-from failsafe.landing import plan_landing
-from failsafe.machine import Disarm, Event, FailsafeMachine, Override, Phase, Release, SetMode
-from failsafe.planner import PlanError
-from failsafe.settings import load_settings
-from failsafe.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, Sample, StateAssembler
+from failsafe.control.controllers import load_gains
+from failsafe.control.controllers.base import VehicleState
+from failsafe.control.planner import PlanError
+from failsafe.core.detection import FailureDetector
+from failsafe.core.landing import plan_landing
+from failsafe.core.machine import Disarm, Event, FailsafeMachine, Override, Phase, Release, SetMode
+from failsafe.core.settings import load_settings
+from failsafe.core.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, Sample, StateAssembler
+from failsafe.model.airframe import load_airframe
 
 from .conftest import CONFIG
 
@@ -579,7 +579,7 @@ def test_standing_at_contact_height_with_a_noisy_vertical_speed_is_a_touchdown_w
 
 
 def _model_detection(motor=4, t=10.0):
-    from failsafe.detector import Detection
+    from failsafe.core.detection import Detection
 
     return Detection(motor, "unknown", "model", t, {"lost_thrust_fraction": 0.37})
 

@@ -37,10 +37,10 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from failsafe.airframe import load_airframe
+from failsafe.core.settings import load_settings
+from failsafe.daemon.tlog import read_tlog
 from failsafe.mavlink import PX4_AUTO_SUB_MODE, PX4_MAIN_MODE, dialect, new_encoder, new_parser, parse_datagram, px4_custom_mode
-from failsafe.settings import load_settings
-from failsafe.tlog import read_tlog
+from failsafe.model.airframe import load_airframe
 
 from .sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
 
@@ -79,7 +79,7 @@ class DaemonProcess(SitlProcess):
     def __init__(self, port: int, tlog, config=DAEMON_CONFIG):
         super().__init__(onboard_remote=1, gcs_remote=1)
         self.port = port
-        self.cmd = [sys.executable, "-m", "failsafe.cli", "run", "--config", str(config),
+        self.cmd = [sys.executable, "-m", "failsafe", "run", "--config", str(config),
                     "--connect", f"udpin://127.0.0.1:{port}", "--log-format", "json", "--tlog", str(tlog)]  # fmt: skip
         self._reader_thread: threading.Thread | None = None
 
@@ -712,7 +712,7 @@ def test_far_future_timestamp_never_engages(daemon):
 # ---- 3. configuration and --connect -----------------------------------------------------------------
 def run_cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "failsafe.cli", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "failsafe", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
     )
 
 

@@ -25,8 +25,8 @@ import tomllib
 
 import tomli_w
 
+from failsafe.core.settings import load_settings
 from failsafe.mavlink import PX4_MAIN_MODE, px4_custom_mode
-from failsafe.settings import load_settings
 
 from .sitl_proc import ROOT, free_udp_port
 from .test_daemon_input import DAEMON_CONFIG, DaemonProcess, Vehicle, d

@@ -10,9 +10,9 @@ import tomllib
 import pytest
 import tomli_w
 
-from failsafe.link import sign
 from failsafe.mavlink import new_parser, parse_datagram
-from sitl.loopback import free_port
+from failsafe.mavlink.codec import sign
+from sitl.harness.loopback import free_port
 
 from .conftest import CONFIG, ROOT
 
@@ -34,7 +34,7 @@ def signed_daemon(tmp_path):
     port = free_port()
     log = tmp_path / "f.jsonl"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "failsafe.cli", "run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{port}",
+        [sys.executable, "-m", "failsafe", "run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{port}",
          "--log-format", "json", "--tlog", str(tmp_path / "f.tlog")],
         stdout=subprocess.DEVNULL, stderr=log.open("w"),
     )  # fmt: skip

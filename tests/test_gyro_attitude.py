@@ -1,5 +1,5 @@
-"""failsafe/gyro_attitude.py (the attitude from the gyros while engaged) against scipy's rotations, and its
-hook in the px4-dds adapter (failsafe/adapters/px4_dds_adapter.py) on real MAVLink messages."""
+"""failsafe/core/gyro_attitude.py (the attitude from the gyros while engaged) against scipy's rotations, and its
+hook in the px4-dds adapter (failsafe/adapters/px4_dds.py) on real MAVLink messages."""
 
 import math
 from dataclasses import replace
@@ -9,7 +9,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
-from failsafe import gyro_attitude as ga
+from failsafe.core import gyro_attitude as ga
 
 
 def _scipy(q_wxyz) -> Rotation:
@@ -93,8 +93,8 @@ def test_unusable_inputs_are_refused_by_name(call, match):
 
 def _adapter(**px4_dds):
     from failsafe.adapters import make_adapter
-    from failsafe.settings import load_settings
-    from sitl.px4_sim import DEFAULT_CONFIG
+    from failsafe.core.settings import load_settings
+    from sitl.backends.px4_hil import DEFAULT_CONFIG
 
     s = load_settings(DEFAULT_CONFIG.parent / "failsafe_px4_dds.toml")
     return make_adapter("px4-dds", replace(s, px4_dds=replace(s.px4_dds, **px4_dds)))
@@ -113,7 +113,7 @@ def _imu_msg(time_s, gyro):
 
 
 def test_px4_dds_adapter_flies_on_the_integrated_gyros_while_engaged_and_on_px4s_attitude_otherwise():
-    from failsafe.telemetry import Attitude
+    from failsafe.core.telemetry import Attitude
 
     a = _adapter(engaged_attitude="gyro", gyro_max_gap_s=0.05)
     spin = (0.0, 0.0, 8.0)
@@ -152,9 +152,9 @@ def test_px4_dds_adapter_with_engaged_attitude_autopilot_passes_px4s_attitude_th
 def test_px4_dds_adapter_judges_ekf2_delay_max_from_a_real_param_value(delay_ms, event):
     """The adapter asks for EKF2_DELAY_MAX at start; 9 rad/s x 200 ms (the SITL default, where every landing
     crashed) is past 1 rad and is warned about by name, with the largest horizon allowed."""
-    from failsafe.events import gcs_text
-    from failsafe.link import Codec, ParamValue, decode_common
+    from failsafe.daemon.eventlog import gcs_text
     from failsafe.mavlink import dialect as d
+    from failsafe.mavlink.codec import Codec, ParamValue, decode_common
 
     a = _adapter()
     reqs = a.stream_requests(Codec(1, 191, 1, 1, None))

@@ -12,10 +12,10 @@ import math
 import numpy as np
 import pytest
 
-from failsafe.config import ConfigError
-from sitl.config import load_sitl_config
-from sitl.physics import X_OMEGA, X_QUAT, X_VEL
-from sitl.vehicle import Vehicle
+from failsafe.model.specs import ConfigError
+from sitl.model.config import load_sitl_config
+from sitl.model.physics import X_OMEGA, X_QUAT, X_VEL
+from sitl.vehicle.core import Vehicle
 
 from .sitl_proc import SITL_CONFIG, MavClient, SitlProcess
 
@@ -191,8 +191,8 @@ def test_loopback_model_detector_uses_the_imu_between_ticks(tmp_path):
     sample between two ticks (its stamp is on the 4 ms grid, not a 10 ms sample), and it lands."""
     import json
 
-    from sitl.loopback import run_loopback
-    from sitl.scenario import load_scenario
+    from sitl.harness.loopback import run_loopback
+    from sitl.harness.scenario import load_scenario
 
     sc = load_scenario(SITL_CONFIG.parent / "scenarios" / "hover_failure.toml")
     sitl = {"esc": {"telemetry": "none"}, "telemetry": {"highres_imu_hz": 250.0}, "wind": dict(sc.loopback.sitl["wind"])}

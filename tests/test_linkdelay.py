@@ -2,7 +2,7 @@
 
 import pytest
 
-from failsafe.linkdelay import LinkDelayEstimator, needed_loop_delay_s
+from failsafe.core.linkdelay import LinkDelayEstimator, needed_loop_delay_s
 
 
 def test_round_trips_are_matched_by_their_stamp_and_summarised():

@@ -17,10 +17,10 @@ from datetime import datetime
 
 import pytest
 
-from failsafe.flightlog import ctrl_rows
-from sitl.loopback import BIN, EventTail, Ports, Processes, failsafe_config, quiet_mavsdk, run_loopback, sitl_config
-from sitl.offline import run_offline
-from sitl.scenario import load_scenario
+from failsafe.tools.logs import ctrl_rows
+from sitl.harness.loopback import BIN, EventTail, Ports, Processes, failsafe_config, quiet_mavsdk, run_loopback, sitl_config
+from sitl.harness.offline import run_offline
+from sitl.harness.scenario import load_scenario
 
 from .conftest import CONFIG
 
@@ -64,7 +64,7 @@ def test_motor_off_is_acted_on_at_once(hover_paper):
 
 def test_flight_log_is_a_tlog_and_plots(hover_paper, tmp_path):
     _, _, out = hover_paper
-    tlog = out / "failsafe.tlog"
+    tlog = out / "failsafe.daemon.tlog"
     dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "HEARTBEAT,SET_ACTUATOR_CONTROL_TARGET", str(tlog)],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert dump.returncode == 0
@@ -302,7 +302,7 @@ def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
     aborted = tail.first("aborted")
     assert aborted and "handing control back" in aborted["reason"] and "SIGTERM, then a second signal" in aborted["reason"]
     # the overrides sent while stale are the safe descent command: the running pair equal
-    from failsafe.tlog import read_tlog
+    from failsafe.daemon.tlog import read_tlog
 
     t0, t1 = wall(stale), wall(resumed)
     ov = [

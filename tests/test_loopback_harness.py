@@ -7,9 +7,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from failsafe.airframe import load_airframe
-from sitl.config import load_sitl_config
-from sitl.loopback import (
+from failsafe.model.airframe import load_airframe
+from sitl.harness.loopback import (
     MAV_CMD_INJECT_FAILURE,
     MAV_CMD_NAV_TAKEOFF,
     LoopbackError,
@@ -18,7 +17,8 @@ from sitl.loopback import (
     sitl_config,
     truth_index,
 )
-from sitl.scenario import MismatchSpec, load_scenario
+from sitl.harness.scenario import MismatchSpec, load_scenario
+from sitl.model.config import load_sitl_config
 
 from .conftest import CONFIG
 
@@ -91,7 +91,7 @@ def test_paper_cases_fly_the_ideal_vehicle_and_the_product_case_a_realistic_one(
 
 
 def test_plot_axes_ignore_numerical_noise_and_the_title_says_what_flew(tmp_path):
-    from failsafe.record import MIN_SPAN, FlightRecord, flight_title, plot_fig3, sensible_ylim
+    from failsafe.model.record import MIN_SPAN, FlightRecord, flight_title, plot_fig3, sensible_ylim
 
     lo, hi = sensible_ylim(np.full(100, 3.0) + 1e-13 * np.arange(100), MIN_SPAN["[deg]"])
     assert hi - lo == pytest.approx(1.05) and lo < 3.0 < hi  # not a 1e-13 deg axis
@@ -133,7 +133,7 @@ def test_actuation_motor_lag_is_flown_and_told_to_the_daemon(tmp_path):
 
 def test_the_uncontrolled_angle_is_unwrapped_in_the_plot():
     """A tumble through 180 deg draws as one curve (issue 12: angles are unwrapped)."""
-    from failsafe.record import FlightRecord, fig3_panels
+    from failsafe.model.record import FlightRecord, fig3_panels
 
     rec = FlightRecord(running_motors=(1, 3), controller="reduced_attitude")
     angles = np.radians(np.linspace(150.0, 210.0, 61))
@@ -145,13 +145,13 @@ def test_the_uncontrolled_angle_is_unwrapped_in_the_plot():
 
 
 def test_a_ctrl_c_is_kept_even_when_the_coroutine_swallows_the_cancellation():
-    """sitl.loopback.run_keeping_sigint: MAVSDK's streams can swallow the task's cancellation, and
+    """sitl.harness.loopback.run_keeping_sigint: MAVSDK's streams can swallow the task's cancellation, and
     plain asyncio.run then returns normally and the Ctrl-C is lost (seen in CI)."""
     import asyncio
     import os
     import signal
 
-    from sitl.loopback import run_keeping_sigint
+    from sitl.harness.loopback import run_keeping_sigint
 
     async def swallowing():
         asyncio.get_running_loop().call_later(0.05, os.kill, os.getpid(), signal.SIGINT)

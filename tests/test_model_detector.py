@@ -1,4 +1,4 @@
-"""The model-based detector (failsafe/model_detector.py) on the physics' IMU (sitl/detection.py).
+"""The model-based detector (failsafe/core/model_detector.py) on the physics' IMU (sitl/analysis/detector_study.py).
 
 The full acceptance run (100 cases at 100 and 250 Hz, 600 s of healthy flight) is
 bench/model_detector.py; these check a lean subset of the same cases."""
@@ -11,14 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from failsafe.airframe import load_airframe
-from failsafe.config import ConfigError
-from failsafe.detector import FailureDetector
-from failsafe.model_detector import FusedDetector, ModelDetector
-from failsafe.settings import load_settings
-from failsafe.telemetry import ActuatorOutputs, EscInfo
-from sitl.config import load_sitl_config
-from sitl.detection import Flight, failure_case, healthy_flight
+from failsafe.core.detection import FailureDetector
+from failsafe.core.model_detector import FusedDetector, ModelDetector
+from failsafe.core.settings import load_settings
+from failsafe.core.telemetry import ActuatorOutputs, EscInfo
+from failsafe.model.airframe import load_airframe
+from failsafe.model.specs import ConfigError
+from sitl.analysis.detector_study import Flight, failure_case, healthy_flight
+from sitl.model.config import load_sitl_config
 
 ROOT = Path(__file__).resolve().parent.parent
 SETTINGS = load_settings(ROOT / "config" / "failsafe.toml")
@@ -108,8 +108,8 @@ def test_loopback_hover_failure_lands_on_the_model_detector_alone(tmp_path):
     no ESC_INFO/ESC_STATUS and the autopilot knows of no failure.  Only the model detector can act."""
     import json
 
-    from sitl.loopback import run_loopback
-    from sitl.scenario import load_scenario
+    from sitl.harness.loopback import run_loopback
+    from sitl.harness.scenario import load_scenario
 
     sc = load_scenario(ROOT / "config" / "scenarios" / "hover_failure.toml")
     lb = dataclasses.replace(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl.montecarlo import build_report, by_factor, campaign, draw_case, run_case, wilson, write_failed
+from sitl.analysis.montecarlo import build_report, by_factor, campaign, draw_case, run_case, wilson, write_failed
 
 ROOT = Path(__file__).resolve().parent.parent
 SITL = Path(sys.executable).parent / "sitl"
@@ -100,14 +100,14 @@ def test_cli_writes_report_plots_and_rejects_bad_runs(tmp_path):
 def test_a_loopback_case_is_the_drawn_case_on_the_relay(tmp_path):
     """--loopback's scenario: the drawn case as an in-air start, the drawn link on the relay
     both ways (delay + uniform 0..jitter as offline), loadable and flyable as written."""
-    from sitl.loopback import check_honoured
-    from sitl.montecarlo import (
+    from sitl.analysis.montecarlo import (
         build_scenario,
         loopback_design_delay_s,
         loopback_indices,
         loopback_lockstep,
         loopback_scenario_dict,
     )
+    from sitl.harness.loopback import check_honoured
 
     assert loopback_indices(1000, 5) == [0, 250, 500, 749, 999]
     assert loopback_indices(7, 1) == [0] and loopback_indices(3, 3) == [0, 1, 2] and loopback_indices(9, 0) == []

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from sitl.offline import run_offline
-from sitl.scenario import load_scenario
+from sitl.harness.offline import run_offline
+from sitl.harness.scenario import load_scenario
 
 from .conftest import CONFIG
 
@@ -75,7 +75,7 @@ def test_cli_writes_report_and_plots(tmp_path):
         [
             sys.executable,
             "-m",
-            "sitl.cli",
+            "sitl",
             "scenario",
             str(SCEN / "case_c.toml"),
             "--offline",
@@ -132,7 +132,7 @@ def test_cli_bad_scenario_names_field(tmp_path):
             '"../controllers"', f'"{CONFIG}/controllers"'
         )
     )
-    proc = subprocess.run([sys.executable, "-m", "sitl.cli", "scenario", str(bad), "--offline"], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "sitl", "scenario", str(bad), "--offline"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "control_period_s = -0.01 is out of range" in proc.stderr
 

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from failsafe.events import gcs_text, statustext_chunks
-from failsafe.link import overrides_refused
+from failsafe.daemon.eventlog import gcs_text, statustext_chunks
 from failsafe.mavlink import dialect as d
+from failsafe.mavlink.codec import overrides_refused
 from tests.sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
 from tests.test_daemon_input import DaemonProcess, Vehicle
 
@@ -47,7 +47,7 @@ def flight(tmp_path_factory):
     GCS on the SITL's GCS port injects motor 2's failure and listens until the failsafe is done."""
     tmp = tmp_path_factory.mktemp("flight")
     dport = free_udp_port()
-    daemon = DaemonProcess(dport, tmp / "failsafe.tlog")
+    daemon = DaemonProcess(dport, tmp / "failsafe.daemon.tlog")
     daemon.cmd += ["--lockstep", "--name", "hover10_motor2"]
     sitl = SitlProcess("--lockstep", "--start", HOVER, "--param", "SYS_FAILURE_EN=1",
                        onboard_remote=dport, gcs_remote=free_udp_port())  # fmt: skip
@@ -78,7 +78,7 @@ def flight(tmp_path_factory):
         sitl.stop()
         daemon.stop()
         gcs.close()
-    return {"seen": seen, "daemon": daemon, "sitl": sitl, "tlog": tmp / "failsafe.tlog"}
+    return {"seen": seen, "daemon": daemon, "sitl": sitl, "tlog": tmp / "failsafe.daemon.tlog"}
 
 
 @pytest.mark.slow
@@ -107,8 +107,8 @@ def test_gcs_hears_the_failsafe_sequence_for_an_injected_failure(flight):
 
 @pytest.mark.slow
 def test_failsafe_plot_title_names_flight_controller_airframe_and_outcome(flight, tmp_path):
-    from failsafe.flightlog import record_from_tlog
-    from failsafe.record import plot_fig3
+    from failsafe.model.record import plot_fig3
+    from failsafe.tools.logs import record_from_tlog
 
     record, title = record_from_tlog(flight["tlog"])
     assert title.startswith("hover10_motor2: reduced_attitude on paper_x, landed ("), title
@@ -191,7 +191,7 @@ def daemon_tlog(tmp_path_factory):
     """A .tlog the real daemon wrote while a vehicle peer sent it 0.5 s of hover telemetry."""
     tmp = tmp_path_factory.mktemp("tlog")
     port = free_udp_port()
-    daemon = DaemonProcess(port, tmp / "failsafe.tlog")
+    daemon = DaemonProcess(port, tmp / "failsafe.daemon.tlog")
     v = Vehicle(port)
     try:
         daemon.start()
@@ -199,7 +199,7 @@ def daemon_tlog(tmp_path_factory):
     finally:
         daemon.stop()
         v.close()
-    return tmp / "failsafe.tlog"
+    return tmp / "failsafe.daemon.tlog"
 
 
 def _run(*argv, timeout=120):
@@ -282,8 +282,8 @@ def _variant(tmp_path, key: str, value: str):
 
 
 def test_flyability_of_the_paper_vehicle_and_of_two_that_cannot_hover_as_birotors(tmp_path):
-    from failsafe.airframe import load_airframe
-    from failsafe.flyability import flyability, load_limits
+    from failsafe.model.airframe import load_airframe
+    from failsafe.model.flyability import flyability, load_limits
 
     limits = load_limits(ROOT / "config" / "flyability.toml")
     assert all(c.ok for c in flyability(load_airframe(ROOT / "config" / "airframes" / "paper_x.toml"), limits))
@@ -398,8 +398,8 @@ def test_auto_disarm_after_landing_outside_land_mode():
     """COM_DISARM_LAND: landed in OFFBOARD (a companion flew it down) and left armed, it disarms 2 s later."""
     import dataclasses
 
-    from sitl.config import load_sitl_config, load_start
-    from sitl.vehicle import Vehicle as SimVehicle
+    from sitl.model.config import load_sitl_config, load_start
+    from sitl.vehicle.core import Vehicle as SimVehicle
 
     cfg = load_sitl_config(ROOT / "config" / "sitl.toml")
     start = dataclasses.replace(load_start(ROOT / "config" / "starts" / "hover.toml"), pos_ned_m=(0.0, 0.0, -0.5))
@@ -551,8 +551,8 @@ def test_sitl_table_shows_a_counter_each_result_and_an_eta(tmp_path):
 
 
 def test_case_b_yaw_rate_never_settles_and_says_so():
-    from sitl.offline import run_offline
-    from sitl.scenario import load_scenario
+    from sitl.harness.offline import run_offline
+    from sitl.harness.scenario import load_scenario
 
     r, _ = run_offline(load_scenario(ROOT / "config" / "scenarios" / "case_b.toml"))
     assert r["yaw_rate_settling_s"] is None and r["yaw_rate_settled"] is False

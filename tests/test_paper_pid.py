@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from failsafe.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
-from failsafe.controllers.base import arm_frame, arm_inertia, birotor_motor_speeds
-from failsafe.controllers.paper_pid import euler_rates, pitch_torque
-from failsafe.planner import Sample
-from failsafe.rotation import euler_from_rotmat, quat_from_euler
-from sitl.physics import State, derivative
+from failsafe.control.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
+from failsafe.control.controllers.base import arm_frame, arm_inertia, birotor_motor_speeds
+from failsafe.control.controllers.paper_pid import euler_rates, pitch_torque
+from failsafe.control.planner import Sample
+from failsafe.model.rotation import euler_from_rotmat, quat_from_euler
+from sitl.model.physics import State, derivative
 
 from . import euler_model
 from .conftest import CONFIG

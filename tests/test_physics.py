@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from failsafe.rotation import euler_from_rotmat, quat_from_euler, quat_to_rotmat
-from sitl.physics import Environment, Plant, State, derivative, step
+from failsafe.model.rotation import euler_from_rotmat, quat_from_euler, quat_to_rotmat
+from sitl.model.physics import Environment, Plant, State, derivative, step
 
 from . import euler_model
 

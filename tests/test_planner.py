@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from failsafe.planner import (
+from failsafe.control.planner import (
     PEAK_ACCELERATION_FACTOR,
     PEAK_VELOCITY_FACTOR,
     Arc,

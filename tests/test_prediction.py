@@ -1,4 +1,4 @@
-"""Dead reckoning over a lost sample (failsafe.telemetry.predict_sample), checked against
+"""Dead reckoning over a lost sample (failsafe.core.telemetry.predict_sample), checked against
 the exact solution of constant velocity and constant body rates."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
-from failsafe.controllers.base import VehicleState
-from failsafe.telemetry import Sample, predict_sample
+from failsafe.control.controllers.base import VehicleState
+from failsafe.core.telemetry import Sample, predict_sample
 
 
 def sample(q_wxyz=(1.0, 0.0, 0.0, 0.0), omega=(0.0, 0.0, 0.0), t=10.0):

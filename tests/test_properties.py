@@ -17,20 +17,20 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from failsafe.airframe import load_airframe
-from failsafe.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
-from failsafe.detector import STATUSTEXT_RE, FailureDetector
-from failsafe.events import EventLog
-from failsafe.landing import plan_landing
-from failsafe.machine import Phase
+from failsafe.control.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
+from failsafe.control.planner import PlanError
+from failsafe.control.planner import Sample as Setpoint
+from failsafe.core.detection import STATUSTEXT_RE, FailureDetector
+from failsafe.core.landing import plan_landing
+from failsafe.core.machine import Phase
+from failsafe.core.settings import load_settings
+from failsafe.core.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, StateAssembler
+from failsafe.daemon.eventlog import EventLog
+from failsafe.daemon.service import FailsafeService
+from failsafe.daemon.tlog import TlogWriter
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder
-from failsafe.planner import PlanError
-from failsafe.planner import Sample as Setpoint
-from failsafe.service import FailsafeService
-from failsafe.settings import load_settings
-from failsafe.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, StateAssembler
-from failsafe.tlog import TlogWriter
+from failsafe.model.airframe import load_airframe
 
 from .conftest import CONFIG
 

@@ -1,6 +1,6 @@
 # ruff: noqa: F811 - the MAVSDK fixture from test_px4_sitl is a test parameter here
 """End to end on the real PX4 v1.16.1 SITL: the real daemon (``failsafe run --autopilot px4-dds``) after a motor
-failure in our physics, over DDS ``ActuatorMotors`` (``sitl.px4_run.fly_dds_failure``).
+failure in our physics, over DDS ``ActuatorMotors`` (``sitl.harness.px4.fly_dds_failure``).
 
 Its own PX4 instance (a crash leaves PX4's EKF2 unable to pass its preflight checks again without a reboot, so
 this flight cannot share tests/test_px4_sitl.py's instance); the binaries at ``$PX4_SITL_DIR`` or
@@ -12,7 +12,7 @@ import json
 
 import pytest
 
-from sitl.px4_run import Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, free_udp_port, mavsdk_takeoff
+from sitl.harness.px4 import Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, free_udp_port, mavsdk_takeoff
 
 PX4_DIR = find_px4_dir()
 if PX4_DIR is None:

@@ -1,6 +1,6 @@
 """Acceptance against the real PX4 v1.16.1 SITL on our physics (``sitl px4-sim``) and the real uXRCE-DDS agent.
 
-One PX4 instance (its own number, see :func:`sitl.px4_run.free_instance`) is booted for the module and
+One PX4 instance (its own number, see :func:`sitl.harness.px4.free_instance`) is booted for the module and
 shared by the tests; each test leaves the vehicle disarmed on the ground.  The binaries are found at
 ``$PX4_SITL_DIR`` or ``../shared/px4``; without them the module is skipped.
 
@@ -15,7 +15,7 @@ from contextlib import aclosing
 
 import pytest
 
-from sitl.px4_run import Px4Sitl, find_px4_dir, mavsdk_takeoff
+from sitl.harness.px4 import Px4Sitl, find_px4_dir, mavsdk_takeoff
 
 PX4_DIR = find_px4_dir()
 if PX4_DIR is None:
@@ -24,15 +24,15 @@ if PX4_DIR is None:
         allow_module_level=True,
     )
 
-from failsafe.adapters.px4_dds import VEHICLE_CMD_DO_SET_MODE, Px4DdsTransport  # noqa: E402
-from failsafe.adapters.px4_dds_types import ARMING_STATE_ARMED, NAV_STATE_OFFBOARD  # noqa: E402
+from failsafe.adapters.dds_transport import VEHICLE_CMD_DO_SET_MODE, Px4DdsTransport  # noqa: E402
+from failsafe.adapters.dds_types import ARMING_STATE_ARMED, NAV_STATE_OFFBOARD  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
 PX4_CUSTOM_MAIN_MODE_AUTO, PX4_CUSTOM_SUB_MODE_AUTO_LOITER = 4, 3  # px4_custom_mode.h
 NAV_STATE_AUTO_LOITER = 4  # VehicleStatus.msg
 
-THR_MDL_FAC = 1.0  # sitl/px4_run.py PX4_PARAMS: output = inverse of the thrust curve of the commanded thrust
+THR_MDL_FAC = 1.0  # sitl/harness/px4.py PX4_PARAMS: output = inverse of the thrust curve of the commanded thrust
 OUTPUT_STEP = 0.0015  # PX4's HIL outputs come in 0.001 steps (PWM-like quantisation), plus float rounding
 
 

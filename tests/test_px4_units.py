@@ -6,10 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from failsafe.adapters.px4_dds import DdsInputError, motors_message, topic_prefix
-from failsafe.config import ConfigError, from_dict, read_toml
-from sitl.physics import X_MOTOR, X_OMEGA, X_POS
-from sitl.px4_sim import (
+from failsafe.adapters.dds_transport import DdsInputError, motors_message, topic_prefix
+from failsafe.model.specs import ConfigError, from_dict, read_toml
+from sitl.backends.px4_hil import (
     DEFAULT_CONFIG,
     FIELDS_BARO,
     Px4Physics,
@@ -17,6 +16,7 @@ from sitl.px4_sim import (
     load_px4_sim_config,
     pressure_hpa,
 )
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +132,7 @@ def test_px4_commands_have_help(sub):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "sitl.cli", sub, "--help"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "sitl", sub, "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "usage:" in r.stdout
 
@@ -141,17 +141,17 @@ def test_px4_sim_refuses_a_bad_fail_at_naming_the_flag():
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "sitl.cli", "px4-sim", "--fail-at", "5@10"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "sitl", "px4-sim", "--fail-at", "5@10"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--fail-at" in r.stderr and "5@10" in r.stderr
 
 
-# ---- the px4-dds adapter (failsafe/adapters/px4_dds_adapter.py) --------------------------------------------
+# ---- the px4-dds adapter (failsafe/adapters/px4_dds.py) --------------------------------------------
 
 DDS_CONFIG = DEFAULT_CONFIG.parent / "failsafe_px4_dds.toml"
 
 
 def _dds_settings(**px4_dds):
-    from failsafe.settings import load_settings
+    from failsafe.core.settings import load_settings
 
     s = load_settings(DDS_CONFIG)
     return replace(s, px4_dds=replace(s.px4_dds, **px4_dds)) if px4_dds else s
@@ -171,7 +171,7 @@ def test_px4_dds_adapter_sends_thrust_fractions_that_px4_maps_back_onto_the_roto
     a.on_event("engaging", {"off_motors": [1, 2], "flying_motors": [4, 3]})
     v = a.motor_values([0.0, 0.0, 0.9, 0.8])
     assert math.isnan(v[0]) and math.isnan(v[1]) and v[2:] == pytest.approx([0.81, 0.64])  # NaN = stopped
-    from failsafe.link import Codec
+    from failsafe.mavlink.codec import Codec
 
     assert a.release(Codec(1, 191, 1, 1, None))  # HOLD over MAVLink
     assert not a.off_motors  # released: no motor is forced off any more
@@ -179,7 +179,7 @@ def test_px4_dds_adapter_sends_thrust_fractions_that_px4_maps_back_onto_the_roto
 
 def test_px4_dds_adapter_refuses_autopilots_without_direct_actuator_and_needs_its_config_table():
     from failsafe.adapters import make_adapter
-    from failsafe.adapters.px4_dds_adapter import Px4DdsAdapterError
+    from failsafe.adapters.px4_dds import Px4DdsAdapterError
     from failsafe.mavlink import dialect as d
 
     a = make_adapter("px4-dds", _dds_settings())
@@ -191,7 +191,7 @@ def test_px4_dds_adapter_refuses_autopilots_without_direct_actuator_and_needs_it
     with pytest.raises(Px4DdsAdapterError, match=r"\[px4_dds\]"):
         make_adapter("px4-dds", replace(_dds_settings(), px4_dds=None))
     with pytest.raises(ConfigError, match="offboard_rate_hz"):
-        from failsafe.settings import Px4DdsSettings
+        from failsafe.core.settings import Px4DdsSettings
 
         from_dict(Px4DdsSettings, {"domain_id": 0, "namespace": "", "thr_mdl_fac": 1.0, "offboard_rate_hz": 2.0, "loopback_only": True})
 

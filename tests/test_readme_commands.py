@@ -17,7 +17,7 @@ import subprocess
 
 import pytest
 
-from sitl.loopback import BIN
+from sitl.harness.loopback import BIN
 
 from .conftest import CONFIG, ROOT
 

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from failsafe import design as D
-from failsafe.airframe import load_airframe
-from failsafe.controllers import DEFAULT_CONTROLLER, NonFiniteInput, VehicleState, load_gains, make_controller
-from failsafe.planner import Sample
-from sitl.offline import run_offline
-from sitl.scenario import MismatchSpec, StartSpec, load_scenario
+from failsafe.control import design as D
+from failsafe.control.controllers import DEFAULT_CONTROLLER, NonFiniteInput, VehicleState, load_gains, make_controller
+from failsafe.control.planner import Sample
+from failsafe.model.airframe import load_airframe
+from sitl.harness.offline import run_offline
+from sitl.harness.scenario import MismatchSpec, StartSpec, load_scenario
 
 from .conftest import CONFIG
 
@@ -133,7 +133,7 @@ def test_design_eigenvalues_stable(airframe, motor):
 
 def test_design_model_matches_physics_linearisation(paper_airframe):
     """The design's A matrix equals a numerical linearisation of the physics (body rates part)."""
-    from sitl.physics import State, derivative
+    from sitl.model.physics import State, derivative
 
     af = paper_airframe
     b = af.birotor(2)

@@ -1,4 +1,4 @@
-"""The impairment relay (sitl/relay.py) with real UDP sockets on loopback.
+"""The impairment relay (sitl/harness/relay.py) with real UDP sockets on loopback.
 
 A "vehicle" socket sends numbered datagrams to the relay's listen port, a "daemon"
 socket receives them at the target and answers; the tests check what arrives, when,
@@ -18,8 +18,8 @@ import time
 
 import pytest
 
-from failsafe.config import ConfigError
-from sitl.relay import Impairment, Relay, parse_impairment
+from failsafe.model.specs import ConfigError
+from sitl.harness.relay import Impairment, Relay, parse_impairment
 
 from .sitl_proc import ROOT
 
@@ -162,7 +162,7 @@ def test_sitl_relay_command():
     port = lp.getsockname()[1]
     lp.close()
     p = subprocess.Popen(
-        [sys.executable, "-m", "sitl.cli", "relay", "--listen", f"127.0.0.1:{port}", "--target", f"127.0.0.1:{daemon.getsockname()[1]}",
+        [sys.executable, "-m", "sitl", "relay", "--listen", f"127.0.0.1:{port}", "--target", f"127.0.0.1:{daemon.getsockname()[1]}",
          "--forward", "duplicate=1", "--blackout", "5"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
@@ -193,7 +193,7 @@ HOVER = ROOT / "config" / "scenarios" / "hover_failure.toml"
 
 
 def _with_link(tmp_path, table: str):
-    from sitl.scenario import load_scenario
+    from sitl.harness.scenario import load_scenario
 
     path = tmp_path / "scenario.toml"
     text = HOVER.read_text().replace('airframe = "../airframes/', f'airframe = "{HOVER.parent.parent}/airframes/')
@@ -220,8 +220,8 @@ def test_hover_failure_lands_through_duplicating_delaying_relay_lockstep(tmp_pat
     attitude is never answered, and every such tick waits out the lockstep timeout.)"""
     import dataclasses
 
-    from sitl.loopback import run_loopback
-    from sitl.scenario import LinkSpec, load_scenario
+    from sitl.harness.loopback import run_loopback
+    from sitl.harness.scenario import LinkSpec, load_scenario
 
     imp = Impairment(duplicate=0.2, delay_s=0.001)
     sc = load_scenario(HOVER)
@@ -237,8 +237,8 @@ def test_hover_failure_lands_through_20_percent_loss_real_time(tmp_path):
     """Real time, 20 % loss both ways: the handshake asks again until confirmed, the landing goes on."""
     import dataclasses
 
-    from sitl.loopback import EventTail, run_loopback
-    from sitl.scenario import LinkSpec, load_scenario
+    from sitl.harness.loopback import EventTail, run_loopback
+    from sitl.harness.scenario import LinkSpec, load_scenario
 
     imp = Impairment(loss=0.2)
     sc = load_scenario(HOVER)
@@ -261,8 +261,8 @@ def test_the_daemon_measures_a_slow_link_and_redesigns_its_loop_before_the_failu
     then the hover failure ('+' frame, instant motors) lands in real time on that link."""
     import dataclasses
 
-    from sitl.loopback import EventTail, run_loopback
-    from sitl.scenario import LinkSpec, load_scenario
+    from sitl.harness.loopback import EventTail, run_loopback
+    from sitl.harness.scenario import LinkSpec, load_scenario
 
     imp = Impairment(delay_s=0.01, jitter_s=0.002)
     sc = load_scenario(HOVER)

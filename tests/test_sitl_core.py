@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from failsafe.config import ConfigError
-from failsafe.rotation import quat_to_rotmat, tilt_deg
-from sitl.autopilot import Allocator
-from sitl.config import EstimatorConfig, StartConfig, load_sitl_config, load_start, with_param
-from sitl.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, State, derivative
-from sitl.vehicle import RAD_S_TO_RPM, Vehicle
+from failsafe.model.rotation import quat_to_rotmat, tilt_deg
+from failsafe.model.specs import ConfigError
+from sitl.model.config import EstimatorConfig, StartConfig, load_sitl_config, load_start, with_param
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, State, derivative
+from sitl.vehicle.autopilot import Allocator
+from sitl.vehicle.core import RAD_S_TO_RPM, Vehicle
 
 from .conftest import CONFIG
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from failsafe.mavlink import dialect
-from sitl.config import load_sitl_config
+from sitl.model.config import load_sitl_config
 
 from .conftest import CONFIG
 from .sitl_proc import SITL_CONFIG, MavClient, SitlProcess, free_udp_port

@@ -313,7 +313,7 @@ def test_refuses_to_start_on_a_taken_port():
         taken.bind(("127.0.0.1", 0))
         port = taken.getsockname()[1]
         res = subprocess.run(
-            [sys.executable, "-m", "sitl.cli", "run", "--gcs-bind", f"127.0.0.1:{port}", "--onboard-bind", "127.0.0.1:0"],
+            [sys.executable, "-m", "sitl", "run", "--gcs-bind", f"127.0.0.1:{port}", "--onboard-bind", "127.0.0.1:0"],
             cwd=ROOT,
             capture_output=True,
             text=True,

@@ -1,6 +1,6 @@
-"""The state predicted to when a command acts (failsafe.smith), checked against the SITL's own
-rigid-body physics (sitl.physics, numba RK) and exact solutions; the arrival-lag tracker
-(failsafe.linkdelay.ArrivalLag)."""
+"""The state predicted to when a command acts (failsafe.core.prediction), checked against the SITL's own
+rigid-body physics (sitl.model.physics, numba RK) and exact solutions; the arrival-lag tracker
+(failsafe.core.linkdelay.ArrivalLag)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from failsafe.airframe import load_airframe
-from failsafe.controllers.base import VehicleState
-from failsafe.linkdelay import ArrivalLag
-from failsafe.rotation import quat_from_euler
-from failsafe.smith import StatePredictor
-from sitl.physics import Plant, State
+from failsafe.control.controllers.base import VehicleState
+from failsafe.core.linkdelay import ArrivalLag
+from failsafe.core.prediction import StatePredictor
+from failsafe.model.airframe import load_airframe
+from failsafe.model.rotation import quat_from_euler
+from sitl.model.physics import Plant, State
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = load_airframe(ROOT / "config" / "airframes" / "paper.toml")
@@ -122,9 +122,9 @@ def test_arrival_lateness_is_measured_against_the_median_lag():
 
 
 def _machine():
-    from failsafe.controllers import load_gains
-    from failsafe.machine import FailsafeMachine
-    from failsafe.settings import load_settings
+    from failsafe.control.controllers import load_gains
+    from failsafe.core.machine import FailsafeMachine
+    from failsafe.core.settings import load_settings
 
     s = load_settings(ROOT / "config" / "failsafe.toml")
     assert s.control.predict_state and not s.link.lockstep
@@ -136,7 +136,7 @@ def test_effect_times_lie_on_the_output_grid_and_the_vehicles_echo_corrects_them
     """The command answering a sample acts at the vehicle's output tick nearest to sample time +
     loop delay + the sample's lateness; the vehicle's ACTUATOR_OUTPUT_STATUS echo of our commands
     says when they really acted, and the median error moves the next effect times."""
-    from failsafe.telemetry import Sample
+    from failsafe.core.telemetry import Sample
 
     m = _machine()
     grid = m.s.control.output_period_s
@@ -181,9 +181,9 @@ def test_the_vehicles_own_outputs_before_engagement_are_what_the_prediction_star
 def test_a_telemetry_gap_is_flown_on_the_prediction_and_said_once():
     """control.predict_state: a gap is announced once (telemetry_stale, action 'state prediction'),
     predicted samples keep the loop stepping, and the next real sample resumes without a reset."""
-    from failsafe.detector import Detection
-    from failsafe.machine import MAV_LANDED_STATE_IN_AIR, Event
-    from failsafe.telemetry import Sample
+    from failsafe.core.detection import Detection
+    from failsafe.core.machine import MAV_LANDED_STATE_IN_AIR, Event
+    from failsafe.core.telemetry import Sample
 
     m = _machine()
     m.on_sample(Sample(8.99, 8_990_000, spinning_state()), 99.99)

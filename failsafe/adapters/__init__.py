@@ -2,17 +2,17 @@
 
 Where a newcomer finds what:
 
-* the daemon's I/O: :mod:`failsafe.service` (asyncio, sockets, timers), :mod:`failsafe.link`
+* the daemon's I/O: :mod:`failsafe.daemon.service` (asyncio, sockets, timers), :mod:`failsafe.mavlink.codec`
   (pymavlink encoding of every frame the daemon sends, the autopilot-independent decoding);
 * the adapters (this package): what differs between autopilots -- recognising the vehicle,
   the streams it is asked for, the mapping of its messages into the core's dataclasses
-  (:mod:`failsafe.telemetry`, :mod:`failsafe.link`), and turning the machine's generic actions
-  (:class:`~failsafe.machine.Override`, :class:`~failsafe.machine.SetMode` = "let the companion
-  fly", :class:`~failsafe.machine.Disarm`) into that autopilot's frames;
-* the maths: :mod:`failsafe.machine`, the detectors, the planner and the controllers, which know
+  (:mod:`failsafe.core.telemetry`, :mod:`failsafe.mavlink.codec`), and turning the machine's generic actions
+  (:class:`~failsafe.core.machine.Override`, :class:`~failsafe.core.machine.SetMode` = "let the companion
+  fly", :class:`~failsafe.core.machine.Disarm`) into that autopilot's frames;
+* the maths: :mod:`failsafe.core.machine`, the detectors, the planner and the controllers, which know
   no autopilot.
 
-The machine's mode is generic: :data:`failsafe.machine.COMPANION_MODE` while the companion flies
+The machine's mode is generic: :data:`failsafe.core.machine.COMPANION_MODE` while the companion flies
 the vehicle; an adapter reports any other mode of its autopilot as a different number.
 
 Adapters: :mod:`failsafe.adapters.px4_mavlink` (PX4 <= v1.13: SET_ACTUATOR_CONTROL_TARGET in
@@ -31,7 +31,7 @@ AUTOPILOT_CHOICES = ("auto", "px4", "ardupilot", "px4-dds")
 
 
 class Adapter(ABC):
-    """What the daemon needs from one autopilot.  ``codec`` is the daemon's :class:`failsafe.link.Codec`
+    """What the daemon needs from one autopilot.  ``codec`` is the daemon's :class:`failsafe.mavlink.codec.Codec`
     (one MAVLink sequence per link); every method returns frames (bytes) or core objects, never sends."""
 
     name: str = "?"
@@ -94,7 +94,7 @@ def adapter_class(name: str):
 
     classes = {"px4": Px4MavlinkAdapter, "ardupilot": ArduPilotAdapter}
     if name == "px4-dds":
-        from failsafe.adapters.px4_dds_adapter import Px4DdsAdapter  # imports cyclonedds only when chosen
+        from failsafe.adapters.px4_dds import Px4DdsAdapter  # imports cyclonedds only when chosen
 
         return Px4DdsAdapter
     if name not in classes:

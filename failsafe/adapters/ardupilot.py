@@ -32,10 +32,10 @@ from __future__ import annotations
 import math
 
 from failsafe.adapters import Adapter
-from failsafe.link import Imu, Status, Text, decode_common
-from failsafe.machine import COMPANION_MODE
+from failsafe.core.machine import COMPANION_MODE
+from failsafe.core.telemetry import ActuatorOutputs, EscStatus
 from failsafe.mavlink import dialect as d
-from failsafe.telemetry import ActuatorOutputs, EscStatus
+from failsafe.mavlink.codec import Imu, Status, Text, decode_common
 
 ARDUCOPTER_MODE_BASE = 1000  # an ArduCopter custom_mode m is reported to the machine as 1000 + m (never COMPANION_MODE)
 SCRIPT_PARAM = "BRF_ENABLE"

@@ -1,247 +1,220 @@
-"""PX4 v1.16 uXRCE-DDS transport (Cyclone DDS) for the future PX4 DDS adapter of the daemon.
+"""PX4 v1.14+ over uXRCE-DDS (``direct_actuator``), with the MAVLink link kept: ``--autopilot px4-dds``.
 
-It talks to PX4 through the Micro XRCE-DDS agent (``MicroXRCEAgent udp4 -p 8888`` on the companion):
+PX4 since v1.14 ignores SET_ACTUATOR_CONTROL_TARGET; a companion commands single motors through the
+uXRCE-DDS client: ``OffboardControlMode{direct_actuator}`` and ``ActuatorMotors`` in OFFBOARD.  This
+adapter owns that output transport (:class:`failsafe.adapters.dds_transport.Px4DdsTransport`); everything else
+stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX4 v1.16"):
 
-* writes ``rt/<ns>fmu/in/offboard_control_mode`` with ``direct_actuator = true`` from a background
-  thread at ``offboard_rate_hz`` (> 2 Hz: PX4 leaves OFFBOARD, and refuses it, once the signal is
-  older than ``COM_OF_LOSS_T``), so that OFFBOARD can be entered at once;
-* writes ``rt/<ns>fmu/in/actuator_motors`` on :meth:`publish_motors` (NaN = motor stopped);
-* writes ``rt/<ns>fmu/in/vehicle_command`` (:meth:`set_offboard`, :meth:`command`);
-* reads ``vehicle_odometry``, ``vehicle_attitude``, ``vehicle_status_v1``, ``vehicle_command_ack`` and
-  ``esc_status`` (the last only if PX4 publishes it: not in v1.16.1's default ``dds_topics.yaml``) with
-  :meth:`poll`.
-
-``<ns>`` is ``""`` for PX4 instance 0 and ``"px4_N/"`` for ``px4 -i N`` (``rcS``: ``uxrce_dds_client
-start -n px4_N``); the DDS domain is PX4's ``UXRCE_DDS_DOM_ID`` (``ROS_DOMAIN_ID`` in SITL).
-
-No daemon integration and no MAVLink here: the autopilot seam (issue 9) will wrap this.  Every write
-and read is wall-clock free: timestamps are the caller's (PX4 re-stamps what it receives from the
-agent with its own clock, through the client's time sync).
+* recognition: HEARTBEAT ``autopilot = MAV_AUTOPILOT_PX4`` cannot tell v1.13 from v1.16, so the adapter
+  is chosen with ``link.autopilot = "px4-dds"`` / ``--autopilot px4-dds``; AUTOPILOT_VERSION is checked
+  (:meth:`refuses`);
+* telemetry over MAVLink (DDS ``vehicle_odometry`` gave no latency gain over MAVLink ATTITUDE, measured):
+  ATTITUDE_QUATERNION + LOCAL_POSITION_NED at the control rate, paired within
+  ``telemetry.max_sample_skew_s`` into samples (PX4 stamps each stream with its own topic's time, so no
+  HIGHRES_IMU closes them), HIGHRES_IMU for the model detector only (:class:`failsafe.mavlink.codec.Imu`),
+  ACTUATOR_OUTPUT_STATUS (the commanded outputs, for the model detector), ESC_INFO / ESC_STATUS if the
+  vehicle has ESC telemetry, HEARTBEAT (main mode, armed), EXTENDED_SYS_STATE;
+* the mode switch: MAVLink DO_SET_MODE OFFBOARD (faster than DDS VehicleCommand, measured);
+* the output stream: DDS ``ActuatorMotors``.  The core's controls are fractions ``u`` of full rotor speed;
+  PX4 takes thrust fractions ``t`` and outputs the ``u`` that solves its thrust model
+  ``t = f u^2 + (1 - f) u`` (``f`` = ``THR_MDL_FAC``, measured: 0.2 -> 0.447 with f = 1), so the adapter
+  sends ``t = f u^2 + (1 - f) u`` with ``px4_dds.thr_mdl_fac`` = the vehicle's ``THR_MDL_FAC``: PX4 then
+  outputs exactly ``u``.  With f = 1 this is ``(w / w_max)^2``.  The stopped motors of the birotor (the
+  machine's ``engaging`` event names them) go as NaN: PX4 outputs its disarmed value, the motor stops
+  (a 0.0 would be the armed idle output);
+* ``OffboardControlMode{direct_actuator}`` streams from :meth:`start` (daemon start) at
+  ``px4_dds.offboard_rate_hz`` (> 2 Hz), so PX4 may enter OFFBOARD at once when a failure comes;
+* the attitude while engaged (``px4_dds.engaged_attitude = "gyro"``): PX4's HIGHRES_IMU gyros integrated
+  from PX4's own attitude at the engagement (:mod:`failsafe.core.gyro_attitude`), in place of ATTITUDE_QUATERNION's
+  quaternion (its rates are kept).  Measured on PX4 v1.16.1: EKF2 under-estimates the tilt by up to 20 deg
+  within 8 s of the birotor's spin, and every landing on it crashed on tilt; the integrated gyros stayed
+  within 4.4 deg of the truth (README, "PX4 v1.16").  Before the engagement every ATTITUDE_QUATERNION
+  re-seeds the integration; a HIGHRES_IMU gap over ``px4_dds.gyro_max_gap_s`` ends it (PX4's attitude again);
+* releasing: ActuatorMotors stop; the OffboardControlMode heartbeat goes on (PX4 would otherwise refuse
+  a later OFFBOARD), so the release also asks PX4 for HOLD (AUTO.LOITER) over MAVLink.
 """
 
 from __future__ import annotations
 
 import math
-import threading
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections import Counter
+from dataclasses import replace
 
-from cyclonedds.core import Policy, Qos
-from cyclonedds.domain import Domain, DomainParticipant
-from cyclonedds.pub import DataWriter
-from cyclonedds.sub import DataReader
-from cyclonedds.topic import Topic
+from failsafe.adapters import Adapter
+from failsafe.adapters.px4_mavlink import decode_px4
+from failsafe.core import gyro_attitude
+from failsafe.core.telemetry import Attitude
+from failsafe.mavlink import dialect as d
+from failsafe.mavlink.codec import Imu, SampleClose
 
-from failsafe.adapters.px4_dds_types import (
-    TOPICS_IN,
-    TOPICS_OUT,
-    ActuatorMotors,
-    OffboardControlMode,
-    VehicleCommand,
-)
-
-MAX_MOTORS = 12  # ActuatorMotors.control length
-VEHICLE_CMD_DO_SET_MODE = 176
-VEHICLE_CMD_COMPONENT_ARM_DISARM = 400
-PX4_CUSTOM_MAIN_MODE_OFFBOARD = 6
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-
-# Cyclone on loopback only, unicast discovery of the agent's participant (no multicast on lo needed).
-LOOPBACK_CONFIG = (
-    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface name='lo'/></Interfaces>"
-    "<AllowMulticast>false</AllowMulticast></General><Discovery><Peers><Peer address='127.0.0.1'/></Peers>"
-    "<ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex>"
-    "</Discovery></Domain></CycloneDDS>"
-)
+PX4_MAIN_MODE_OFFBOARD = 6
+PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3  # px4_custom_mode.h
+PX4_FIRST_DDS_VERSION = (1, 14)  # uxrce_dds_client and OffboardControlMode.direct_actuator (tested on v1.16.1 only)
 
 
-class DdsInputError(ValueError):
-    """A motor command or a setting out of its allowed range."""
+class Px4DdsAdapterError(ValueError):
+    """The adapter cannot be built from these settings."""
 
 
-def topic_prefix(instance: int | None = None, namespace: str | None = None) -> tuple[str, str]:
-    """("rt/<ns>fmu/in/", "rt/<ns>fmu/out/") for PX4 instance N or an explicit namespace."""
-    if namespace is None:
-        namespace = "" if not instance else f"px4_{instance}"
-    ns = f"{namespace.strip('/')}/" if namespace.strip("/") else ""
-    return f"rt/{ns}fmu/in/", f"rt/{ns}fmu/out/"
+def thrust_of_output(u: float, thr_mdl_fac: float) -> float:
+    """The thrust fraction PX4 maps onto output ``u`` (0..1) through THR_MDL_FAC: t = f u^2 + (1 - f) u."""
+    return thr_mdl_fac * u * u + (1.0 - thr_mdl_fac) * u
 
 
-def motors_message(controls: Sequence[float | None], timestamp_us: int = 0) -> ActuatorMotors:
-    """ActuatorMotors from up to 12 commands in 0..1; None or NaN = stopped (NaN on the wire), the rest NaN."""
-    if not 1 <= len(controls) <= MAX_MOTORS:
-        raise DdsInputError(f"controls has {len(controls)} entries (allowed: 1..{MAX_MOTORS})")
-    out = []
-    for i, c in enumerate(controls):
-        if c is None or (isinstance(c, float) and math.isnan(c)):
-            out.append(math.nan)
-            continue
-        if not (isinstance(c, (int, float)) and 0.0 <= c <= 1.0):
-            raise DdsInputError(f"controls[{i}] = {c!r} (allowed: 0..1, or None/NaN for a stopped motor)")
-        out.append(float(c))
-    out += [math.nan] * (MAX_MOTORS - len(out))
-    return ActuatorMotors(timestamp=timestamp_us, timestamp_sample=timestamp_us, reversible_flags=0, control=out)
+class Px4DdsAdapter(Adapter):
+    name = "px4-dds"
+    owns_output = True  # the output stream does not go on the MAVLink link
 
+    def __init__(self, settings):
+        super().__init__(settings)
+        cfg = getattr(settings, "px4_dds", None)
+        if cfg is None:
+            raise Px4DdsAdapterError("link.autopilot = 'px4-dds' needs a [px4_dds] table in the config (config/px4/failsafe_px4_dds.toml)")
+        self.cfg = cfg
+        self.transport = None
+        self.off_motors: frozenset[int] = frozenset()  # 1-based motors sent as NaN while engaged
+        self.sent = 0
+        self.gyro: gyro_attitude.GyroAttitude | None = None  # the gyro-integrated attitude (engaged_attitude = "gyro")
+        self.counters: Counter[str] = Counter()
 
-@dataclass
-class Px4State:
-    """The newest sample of each topic read (None until one arrived)."""
-
-    odometry: object | None = None
-    attitude: object | None = None
-    status: object | None = None
-    esc_status: object | None = None
-    acks: list = field(default_factory=list)  # every VehicleCommandAck taken, oldest first (the caller may clear it)
-
-
-class Px4DdsTransport:
-    """Cyclone DDS writers/readers of the PX4 topics; :meth:`close` ends the heartbeat thread and the participant."""
-
-    def __init__(
-        self,
-        *,
-        domain_id: int = 0,
-        instance: int | None = None,
-        namespace: str | None = None,
-        target_system: int | None = None,
-        source_system: int = 245,
-        source_component: int = 191,
-        offboard_rate_hz: float = 10.0,
-        config_xml: str | None = LOOPBACK_CONFIG,
-    ):
-        if not 0 <= domain_id <= 232:
-            raise DdsInputError(f"domain_id = {domain_id!r} (allowed: 0..232)")
-        if not 2.0 < offboard_rate_hz <= 1000.0:
-            raise DdsInputError(f"offboard_rate_hz = {offboard_rate_hz!r} (allowed: > 2 .. 1000 Hz; PX4 needs > 2 Hz)")
-        self.prefix_in, self.prefix_out = topic_prefix(instance, namespace)
-        self.target_system = (instance or 0) + 1 if target_system is None else target_system
-        self.source_system, self.source_component = source_system, source_component
-        self.offboard_period_s = 1.0 / offboard_rate_hz
-        self._domain = Domain(domain_id, config_xml) if config_xml else None
-        self.participant = DomainParticipant(domain_id)
-        wq = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(1))
-        rq = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(8))
-        self._writers = {
-            name: DataWriter(self.participant, Topic(self.participant, self.prefix_in + name, typ), qos=wq)
-            for name, typ in TOPICS_IN.items()
-        }
-        self._readers = {
-            name: DataReader(self.participant, Topic(self.participant, self.prefix_out + name, typ), qos=rq)
-            for name, typ in TOPICS_OUT.items()
-        }
-        self.state = Px4State()
-        self.counters = {"offboard_mode": 0, "motors": 0, "commands": 0, "received": 0, "bad_samples": 0}
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._heartbeat: threading.Thread | None = None
-
-    # ---- writers -----------------------------------------------------------------------------
-
-    def publish_offboard_mode(self, timestamp_us: int = 0) -> None:
-        """One OffboardControlMode{direct_actuator=true} (the heartbeat thread calls this)."""
-        self._writers["offboard_control_mode"].write(
-            OffboardControlMode(timestamp_us, False, False, False, False, False, False, True)
-        )
-        with self._lock:
-            self.counters["offboard_mode"] += 1
-
-    def start_offboard_heartbeat(self) -> None:
-        """Stream OffboardControlMode{direct_actuator} at offboard_rate_hz until :meth:`close`."""
-        if self._heartbeat is not None:
+    # ---- lifecycle (the service calls these) --------------------------------------------------
+    def start(self) -> None:
+        """Open the DDS participant and start OffboardControlMode{direct_actuator} at once."""
+        if self.transport is not None:
             return
+        from failsafe.adapters.dds_transport import Px4DdsTransport
 
-        stop = self._stop
-
-        def run() -> None:
-            while not stop.is_set():
-                self.publish_offboard_mode()
-                stop.wait(self.offboard_period_s)
-
-        self._heartbeat = threading.Thread(target=run, name="px4-dds-offboard", daemon=True)
-        self._heartbeat.start()
-
-    def publish_motors(self, controls: Sequence[float | None], timestamp_us: int = 0) -> ActuatorMotors:
-        """ActuatorMotors with these commands (PX4 motor order, 0..1; None/NaN = stopped); returns what was sent.
-
-        The values are thrust fractions: PX4 maps them through its thrust model (``THR_MDL_FAC``; with 1 the
-        output is sqrt(value), measured: 0.2 -> 0.447) onto outputs in 0.001 steps; NaN becomes the disarmed
-        output (the motor stops).  PX4 applies them only in OFFBOARD with ``direct_actuator``.
-        """
-        msg = motors_message(controls, timestamp_us)
-        self._writers["actuator_motors"].write(msg)
-        with self._lock:
-            self.counters["motors"] += 1
-        return msg
-
-    def command(self, command: int, *params: float, timestamp_us: int = 0, target_component: int = 1) -> None:
-        """A VehicleCommand (MAVLink MAV_CMD numbering) with up to 7 params."""
-        if len(params) > 7:
-            raise DdsInputError(f"{len(params)} params (allowed: 0..7)")
-        p = list(params) + [0.0] * (7 - len(params))
-        self._writers["vehicle_command"].write(
-            VehicleCommand(
-                timestamp=timestamp_us, param1=p[0], param2=p[1], param3=p[2], param4=p[3], param5=p[4], param6=p[5],
-                param7=p[6], command=command, target_system=self.target_system, target_component=target_component,
-                source_system=self.source_system, source_component=self.source_component, confirmation=0, from_external=True,
-            )  # fmt: skip
-        )
-        with self._lock:
-            self.counters["commands"] += 1
-
-    def set_offboard(self, timestamp_us: int = 0) -> None:
-        """Switch PX4 to OFFBOARD (VEHICLE_CMD_DO_SET_MODE, custom main mode 6)."""
-        self.command(VEHICLE_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_CUSTOM_MAIN_MODE_OFFBOARD, timestamp_us=timestamp_us)
-
-    def arm(self, arm: bool = True, *, force: bool = False, timestamp_us: int = 0) -> None:
-        self.command(VEHICLE_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, 21196.0 if force else 0.0, timestamp_us=timestamp_us)
-
-    # ---- readers -----------------------------------------------------------------------------
-
-    def _take(self, name: str) -> list:
-        """Valid samples of one reader; a sample that does not decode is counted, never raised."""
-        try:
-            got = self._readers[name].take(N=64)
-        except Exception:  # noqa: BLE001 - network input: a bad sample must not end the caller
-            self.counters["bad_samples"] += 1
-            return []
-        ok = [s for s in got if isinstance(s, TOPICS_OUT[name])]
-        self.counters["bad_samples"] += len(got) - len(ok)
-        self.counters["received"] += len(ok)
-        self.counters[f"rx_{name}"] = self.counters.get(f"rx_{name}", 0) + len(ok)
-        return ok
-
-    def poll(self) -> Px4State:
-        """Take what arrived on the readers; the newest sample of each topic stays in :attr:`state`."""
-        for name, attr in (("vehicle_odometry", "odometry"), ("vehicle_attitude", "attitude"),
-                           ("vehicle_status_v1", "status"), ("esc_status", "esc_status")):  # fmt: skip
-            samples = self._take(name)
-            if samples:
-                setattr(self.state, attr, samples[-1])
-        self.state.acks += self._take("vehicle_command_ack")
-        return self.state
-
-    def matched_px4(self) -> dict[str, bool]:
-        """Whether PX4 (through the agent) is matched on each of our topics (discovery done)."""
-        out = {}
-        for name, w in self._writers.items():
-            out[self.prefix_in + name] = bool(w.get_matched_subscriptions())
-        for name, r in self._readers.items():
-            out[self.prefix_out + name] = bool(r.get_matched_publications())
-        return out
-
-    def stop_offboard_heartbeat(self) -> None:
-        """Stop the OffboardControlMode stream (PX4 leaves OFFBOARD after COM_OF_LOSS_T)."""
-        self._stop.set()
-        if self._heartbeat is not None:
-            self._heartbeat.join(timeout=2.0)
-            self._heartbeat = None
-        self._stop.clear()
+        c, ln = self.cfg, self.s.link
+        self.transport = Px4DdsTransport(
+            domain_id=c.domain_id, namespace=c.namespace, target_system=ln.vehicle_system_id,
+            source_system=ln.system_id, source_component=ln.component_id, offboard_rate_hz=c.offboard_rate_hz,
+            **({} if c.loopback_only else {"config_xml": None}),
+        )  # fmt: skip
+        self.transport.start_offboard_heartbeat()
 
     def close(self) -> None:
-        self.stop_offboard_heartbeat()
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
 
-    def __enter__(self) -> Px4DdsTransport:
-        return self
+    def on_event(self, name: str, fields: dict) -> None:
+        if name == "engaging":
+            self.off_motors = frozenset(int(m) for m in fields.get("off_motors", ()))
+        elif name in ("done", "aborted"):
+            self.off_motors = frozenset()
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    @property
+    def engaged(self) -> bool:
+        return bool(self.off_motors)
+
+    def _attitude(self, att: Attitude) -> Attitude:
+        """PX4's attitude, or while engaged the gyro-integrated one at its stamp (module docstring)."""
+        if self.cfg.engaged_attitude != "gyro":
+            return att
+        try:
+            if not self.engaged:
+                self.gyro = gyro_attitude.seed(att.time_s, att.quat_wxyz, att.omega_frd_rad_s)
+                return att
+            if self.gyro is None:
+                self.counters["gyro_attitude_unavailable"] += 1
+                return att
+            q = gyro_attitude.at(self.gyro, att.time_s)
+        except gyro_attitude.GyroAttitudeError:  # corrupt telemetry: the assembler judges (and drops) the sample itself
+            self.counters["gyro_attitude_bad_input"] += 1
+            return att
+        self.counters["gyro_attitude_used"] += 1
+        return replace(att, quat_wxyz=q)
+
+    def _gyro(self, imu: Imu) -> None:
+        if self.cfg.engaged_attitude != "gyro" or self.gyro is None:
+            return
+        try:
+            nxt = gyro_attitude.propagate(self.gyro, imu.time_s, imu.gyro_frd_rad_s, max_gap_s=self.cfg.gyro_max_gap_s)
+        except gyro_attitude.GyroAttitudeError:  # a corrupt IMU sample is skipped; the next one covers its interval
+            self.counters["gyro_attitude_bad_input"] += 1
+            return
+        if nxt is None:
+            self.counters["gyro_attitude_gap_ended"] += 1  # PX4's attitude again (re-seeded only before an engagement)
+        self.gyro = nxt
+
+    # ---- the interface ---------------------------------------------------------------------------
+    @staticmethod
+    def recognises(autopilot: int) -> bool:
+        return autopilot == d.MAV_AUTOPILOT_PX4
+
+    def decode(self, msg) -> list:
+        obj = decode_px4(msg)
+        if isinstance(obj, SampleClose):
+            # PX4 stamps HIGHRES_IMU, ATTITUDE_QUATERNION and LOCAL_POSITION_NED from different topics:
+            # the IMU closes no sample here, it feeds the model detector (and the engaged attitude)
+            imu = Imu(obj.time_s, obj.gyro_frd_rad_s, obj.specific_force_frd_m_s2)
+            self._gyro(imu)
+            return [imu]
+        if isinstance(obj, Attitude):
+            return [self._attitude(obj)]
+        return [] if obj is None else [obj]
+
+    def stream_requests(self, codec) -> list[bytes]:
+        rate = self.s.control.rate_hz
+        frames = [codec.message_interval(mid, rate) for mid in (
+            d.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, d.MAVLINK_MSG_ID_LOCAL_POSITION_NED, d.MAVLINK_MSG_ID_HIGHRES_IMU,
+            d.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS)]  # fmt: skip
+        frames.append(codec.message_interval(d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 10.0))
+        for msg_id in (d.MAVLINK_MSG_ID_HEARTBEAT, d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, d.MAVLINK_MSG_ID_ESC_INFO):
+            frames.append(codec.command(d.MAV_CMD_REQUEST_MESSAGE, float(msg_id)))
+        frames.append(codec.request_message(d.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+        frames.append(codec.param_request("EKF2_DELAY_MAX"))  # judged in on_param
+        return frames
+
+    def on_param(self, name: str, value: float) -> list[tuple[str, dict]]:
+        """EKF2_DELAY_MAX (ms): EKF2's output predictor turns its attitude correction by the body rate times
+        this horizon; past ~pi/2 it corrects the wrong way and the published attitude, velocity and position
+        diverge (PX4 PR #28751; measured here: the SITL's 200 ms in the 8-9 rad/s spin crashed every landing)."""
+        if name != "EKF2_DELAY_MAX" or not math.isfinite(value):
+            return []
+        c = self.cfg
+        phase = c.spin_rate_rad_s * value * 1e-3
+        if phase <= c.max_predictor_phase_rad:
+            return [("vehicle_config_checked", {"param": name, "value_ms": value, "phase_rad": round(phase, 3)})]
+        most = c.max_predictor_phase_rad / c.spin_rate_rad_s * 1e3
+        return [("vehicle_config_warning", {
+            "param": name, "value_ms": value, "phase_rad": round(phase, 3), "allowed_ms": round(most, 1),
+            "text": f"EKF2_DELAY_MAX {value:.0f} ms too long for a {c.spin_rate_rad_s:g} rad/s spin: set <= {most:.0f} ms"})]  # fmt: skip
+
+    def motor_values(self, controls) -> list[float]:
+        """ActuatorMotors values for the core's controls (fractions of full rotor speed), NaN = stopped."""
+        f = self.cfg.thr_mdl_fac
+        out = []
+        for i, u in enumerate(controls):
+            if i + 1 in self.off_motors or not math.isfinite(u):
+                out.append(math.nan)
+            else:
+                out.append(thrust_of_output(min(1.0, max(0.0, float(u))), f))
+        return out
+
+    def output(self, codec, time_usec: int, controls) -> list[bytes]:
+        if self.transport is None:
+            self.start()
+        self.transport.publish_motors(self.motor_values(controls), timestamp_us=0)
+        self.sent += 1
+        self.counters["actuator_motors_sent"] += 1
+        return []  # nothing on the MAVLink link
+
+    def request_control(self, codec) -> list[bytes]:
+        return [codec.set_mode_px4(PX4_MAIN_MODE_OFFBOARD)]
+
+    def disarm(self, codec) -> list[bytes]:
+        return [codec.disarm()]
+
+    def release(self, codec) -> list[bytes]:
+        self.off_motors = frozenset()
+        self.gyro = None
+        return [codec.command(d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER)]
+
+    def refuses(self, autopilot: int, flight_sw_version: int) -> str | None:
+        if autopilot != d.MAV_AUTOPILOT_PX4:
+            return f"autopilot {autopilot} is not PX4 (link.autopilot = 'px4-dds' forces this adapter)"
+        major, minor, patch = flight_sw_version >> 24 & 0xFF, flight_sw_version >> 16 & 0xFF, flight_sw_version >> 8 & 0xFF
+        if (major, minor) < PX4_FIRST_DDS_VERSION:
+            return f"PX4 v{major}.{minor}.{patch} (no uXRCE-DDS direct_actuator before v1.14: use link.autopilot = 'px4')"
+        return None

@@ -19,10 +19,10 @@ from __future__ import annotations
 import math
 
 from failsafe.adapters import Adapter
-from failsafe.link import SampleClose, Status, decode_common
+from failsafe.core.telemetry import ActuatorOutputs, EscInfo, EscStatus
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import px4_mode_from_custom
-from failsafe.telemetry import ActuatorOutputs, EscInfo, EscStatus
+from failsafe.mavlink.codec import SampleClose, Status, decode_common
 
 # PX4 obeys SET_ACTUATOR_CONTROL_TARGET in OFFBOARD up to v1.13; v1.14 removed the handler
 # (actuator_controls was replaced by the control allocator's actuator_motors).

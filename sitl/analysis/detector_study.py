@@ -1,0 +1,203 @@
+"""Offline harness for the model-based detector: the physics' IMU, MAVLink-like, fed to it.
+
+The healthy-quad controller (sitl/vehicle/autopilot.py) flies the plant (sitl/model/physics.py) at the
+IMU rate; every sample the detector (failsafe/core/model_detector.py) gets the gyro and the
+accelerometer (specific force, the interval mean as sitl/vehicle/core.py computes it) with
+white noise, and the commanded outputs, all rounded to float32 as MAVLink carries them
+(HIGHRES_IMU, ACTUATOR_OUTPUT_STATUS) with microsecond timestamps.  Wind with
+first-order Gauss-Markov gusts acts through the translational drag, as in sitl/vehicle/core.py.
+
+A failure is injected at a random physics step: ``motor_off`` leaves the propeller to
+coast down with the motor's spin-down constant (the ESC stops driving it),
+``propeller_loss`` removes its thrust at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from failsafe.core.model_detector import ModelDetector
+from failsafe.core.settings import ModelDetectionSettings
+from failsafe.model.airframe import Airframe
+from failsafe.model.rotation import quat_from_euler, quat_to_rotmat
+from sitl.model.config import AutopilotConfig
+from sitl.model.physics import E_WIND, H_LIMIT, H_SCALE, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, Plant, State
+from sitl.vehicle.autopilot import Measurement, QuadController
+
+PHYSICS_DT_S = 0.001
+LINEAR_DRAG_N_S_M = 0.25  # config/sitl.toml [wind]
+GUST_TIME_CONSTANT_S = 2.0  # config/sitl.toml [wind]
+# IMU noise, per sample: the gyro's is the paper's case B (config/sitl.toml [noise]); the
+# accelerometer's 0.3 m/s^2 is assumed (a MEMS part's white noise is ~0.03 m/s^2 at these
+# bandwidths; frame vibration dominates on a real multirotor).
+GYRO_SD_RAD_S = math.sqrt(2.7e-3)
+ACCEL_SD_M_S2 = 0.3
+
+
+@dataclass(frozen=True)
+class Flight:
+    imu_hz: float = 100.0
+    wind_ned_m_s: tuple = (0.0, 0.0, 0.0)
+    gust_sd_m_s: float = 0.0
+    mass_scale: float = 1.0
+    inertia_scale: float = 1.0
+    motor_time_constant_up_s: float | None = None  # the plant's, when it differs from the model's
+    motor_time_constant_down_s: float | None = None
+    gyro_sd_rad_s: float = GYRO_SD_RAD_S
+    accel_sd_m_s2: float = ACCEL_SD_M_S2
+    float32: bool = True
+    loss_fraction: float = 0.0  # MAVLink samples lost on the link (IMU and outputs alike)
+
+
+class Harness:
+    """One vehicle flown by the healthy-quad controller with the detector listening."""
+
+    def __init__(self, model: Airframe, gains: AutopilotConfig, settings: ModelDetectionSettings, flight: Flight, seed: int,
+                 pos_ned_m=(0.0, 0.0, -20.0), vel_ned_m_s=(0.0, 0.0, 0.0), euler_deg=(0.0, 0.0, 0.0), omega_frd_rad_s=(0.0, 0.0, 0.0)):
+        self.model = model
+        self.flight = flight
+        changes = {
+            "mass_kg": model.mass_kg * flight.mass_scale,
+            "inertia_diag_kg_m2": tuple(v * flight.inertia_scale for v in model.inertia_diag_kg_m2),
+        }
+        if flight.motor_time_constant_up_s is not None:
+            changes["motor_time_constant_up_s"] = flight.motor_time_constant_up_s
+            changes["motor_time_constant_down_s"] = flight.motor_time_constant_down_s or flight.motor_time_constant_up_s
+        self.plant_af = dataclasses.replace(model, **changes)
+        self.n_sub = int(round(1.0 / flight.imu_hz / PHYSICS_DT_S))
+        self.dt = self.n_sub * PHYSICS_DT_S
+        self.ctrl = QuadController(model, gains, self.dt)
+        self.idle = gains.idle_speed_fraction
+        wq = model.hover_motor_speed_quad_rad_s
+        q0 = quat_from_euler(*(math.radians(a) for a in euler_deg))
+        s0 = State(np.array(pos_ned_m, float), np.array(vel_ned_m_s, float), np.array(q0, float), np.array(omega_frd_rad_s, float), np.full(4, wq))
+        self.env = Environment(wind_ned_m_s=tuple(flight.wind_ned_m_s), linear_drag_n_s_m=LINEAR_DRAG_N_S_M)
+        self.plant = Plant(self.plant_af, s0, env=self.env, dt_s=PHYSICS_DT_S)
+        # the harness stamps each command when it takes effect (as PX4 does), not as the SITL does
+        self.detector = ModelDetector(dataclasses.replace(settings, command_delay_s=0.0), model)
+        noise_seq, gust_seq, fail_seq = np.random.SeedSequence(seed).spawn(3)
+        self.rng = np.random.default_rng(noise_seq)
+        self.gust_rng = np.random.default_rng(gust_seq)
+        self.fail_rng = np.random.default_rng(fail_seq)
+        self.wind = np.array(flight.wind_ned_m_s, float)
+        self.gust = np.zeros(3)
+        self.gust_phi = math.exp(-self.dt / GUST_TIME_CONSTANT_S)
+        self.gust_drive = flight.gust_sd_m_s * math.sqrt(1.0 - self.gust_phi**2)
+        self.t_us = 0
+        self.cmd = (wq / model.motor_speed_max_rad_s,) * 4
+        self.failed: tuple[int, str, float] | None = None  # motor, kind, time
+        self.detections = []
+        self.detector.on_outputs(0.0, self._f32(self.cmd))
+
+    def _f32(self, v):
+        return tuple(float(np.float32(x)) for x in v) if self.flight.float32 else tuple(v)
+
+    def _fail(self, motor: int, kind: str) -> None:
+        h = self.plant.health
+        if kind == "motor_off":
+            h[motor - 1, H_LIMIT] = 0.0  # the ESC stops driving it: it coasts down with the spin-down lag
+        else:
+            h[motor - 1, H_SCALE] = 0.0  # propeller gone: no thrust, no drag torque
+        self.failed = (motor, kind, self.plant.time_s)
+
+    def step(self, pos_sp, vel_ff, yaw_sp=0.0, fail: tuple[int, str] | None = None) -> None:
+        """One IMU period: command, physics (with the failure at a random step), then the sample."""
+        x = self.plant.x
+        self.gust = self.gust_phi * self.gust + self.gust_drive * self.gust_rng.standard_normal(3)
+        self.plant.env[E_WIND : E_WIND + 3] = self.wind + self.gust
+        w_max = self.model.motor_speed_max_rad_s
+        w_cmd = [c * w_max for c in self.cmd]
+        v0 = x[X_VEL : X_VEL + 3].copy()
+        if fail is not None:
+            k = int(self.fail_rng.integers(0, self.n_sub))
+            self.plant.advance(w_cmd, k)
+            self._fail(*fail)
+            self.plant.advance(w_cmd, self.n_sub - k)
+        else:
+            self.plant.advance(w_cmd, self.n_sub)
+        self.t_us += int(round(self.dt * 1e6))
+        t = self.t_us * 1e-6
+        accel = (x[X_VEL : X_VEL + 3] - v0) / self.dt
+        r = quat_to_rotmat(x[X_QUAT : X_QUAT + 4])
+        fx, fy, fz = accel[0], accel[1], accel[2] - self.model.gravity_m_s2
+        n = self.rng.standard_normal(6)
+        sf = (
+            r[0] * fx + r[3] * fy + r[6] * fz + self.flight.accel_sd_m_s2 * n[0],
+            r[1] * fx + r[4] * fy + r[7] * fz + self.flight.accel_sd_m_s2 * n[1],
+            r[2] * fx + r[5] * fy + r[8] * fz + self.flight.accel_sd_m_s2 * n[2],
+        )
+        gyro = tuple(float(x[X_OMEGA + i]) + self.flight.gyro_sd_rad_s * n[3 + i] for i in range(3))
+        t_imu = self.t_us * 1e-6
+        lost_imu, lost_out = (self.flight.loss_fraction > 0.0 and self.rng.random() < self.flight.loss_fraction for _ in range(2))
+        if not lost_imu:
+            self.detections += self.detector.on_imu(t_imu, self._f32(gyro), self._f32(sf))
+        # the autopilot's next command (from the truth state: the estimator is not what is tested)
+        meas = Measurement(t, tuple(float(v) for v in x[X_POS : X_POS + 3]), tuple(float(v) for v in x[X_VEL : X_VEL + 3]),
+                           tuple(float(v) for v in x[X_QUAT : X_QUAT + 4]), tuple(float(v) for v in x[X_OMEGA : X_OMEGA + 3]))
+        cmd, _ = self.ctrl.update(meas, pos_sp, vel_ff, yaw_sp)
+        self.cmd = tuple(min(max(c, self.idle), 1.0) for c in cmd)
+        if not lost_out:
+            self.detector.on_outputs(t, self._f32(self.cmd))
+
+
+def failure_case(model, gains, settings, flight: Flight, seed: int, motor: int, kind: str = "motor_off",
+                 vel_ned_m_s=(0.0, 0.0, 0.0), warmup_s: float = 1.0, window_s: float = 0.3) -> dict:
+    """Fly ``warmup_s`` healthy (at ``vel_ned_m_s``), fail ``motor``; the detection latency and motor."""
+    h = Harness(model, gains, settings, flight, seed, vel_ned_m_s=vel_ned_m_s)
+    p0 = np.array((0.0, 0.0, -20.0))
+    v = np.array(vel_ned_m_s, float)
+    n_warm = int(round(warmup_s / h.dt))
+    false_alarms = []
+    for k in range(int(round((warmup_s + window_s) / h.dt))):
+        t = k * h.dt
+        sp = tuple(p0 + v * t)
+        h.step(sp, tuple(v), fail=(motor, kind) if k == n_warm else None)
+        if h.failed is None and h.detections:
+            false_alarms += h.detections
+            h.detections = []
+        if h.failed is not None and h.detections:
+            break
+    if not h.detections:
+        return {"detected": False, "motor": None, "latency_s": math.nan, "false_alarms": len(false_alarms)}
+    d = h.detections[0]
+    return {"detected": True, "motor": d.motor, "right": d.motor == motor, "latency_s": d.time_s - h.failed[2],
+            "false_alarms": len(false_alarms), "evidence": d.evidence}
+
+
+def healthy_flight(model, gains, settings, flight: Flight, seed: int, duration_s: float = 600.0, leg_m=(20.0, 50.0)) -> dict:
+    """Aggressive healthy flight: full-speed legs between random waypoints (the position
+    loop saturates at the speed limit and brakes hard at each), in wind and gusts."""
+    h = Harness(model, gains, settings, flight, seed)
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[3])
+    target = np.array((0.0, 0.0, -20.0))
+    legs = 0
+    peak_speed = 0.0
+    full_speed_legs = 0
+    leg_peak = 0.0
+    max_lost = 0.0
+    max_cusum = 0.0
+    vmax = gains.max_vel_xy_m_s
+    for _ in range(int(round(duration_s / h.dt))):
+        pos = h.plant.x[X_POS : X_POS + 3]
+        if np.linalg.norm(pos[:2] - target[:2]) < 0.5 and abs(pos[2] - target[2]) < 0.5:
+            legs += 1
+            full_speed_legs += leg_peak > 0.95 * vmax
+            leg_peak = 0.0
+            ang = rng.uniform(0, 2 * math.pi)
+            dist = rng.uniform(*leg_m)
+            target = np.array((pos[0] + dist * math.cos(ang), pos[1] + dist * math.sin(ang), -rng.uniform(8.0, 40.0)))
+        h.step(tuple(target), (0.0, 0.0, 0.0), yaw_sp=0.0)
+        sp = float(np.linalg.norm(h.plant.x[X_VEL : X_VEL + 2]))
+        leg_peak = max(leg_peak, sp)
+        peak_speed = max(peak_speed, sp)
+        st = h.detector.state
+        if st.judged:
+            max_lost = max(max_lost, max(st.lost_fraction))
+            max_cusum = max(max_cusum, max(st.cusum_s))
+    return {"false_alarms": len(h.detections), "legs": legs, "full_speed_legs": int(full_speed_legs), "peak_speed_m_s": peak_speed,
+            "sim_time_s": duration_s, "detections": [(d.motor, round(d.time_s, 3)) for d in h.detections], "max_lost_thrust_fraction": max_lost,
+            "max_cusum_s": max_cusum}

@@ -1,0 +1,66 @@
+"""Tracking figures of a flight record, shared by the offline and the loopback reports.
+
+Tracking figures cover the plan up to ``plan_end_s`` (the paper's run); the descent
+onto the ground after it has its own key.  "after 1 s" counts from ``start_s``, the
+first controller step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from failsafe.model.record import RAD_S_TO_RPM, FlightRecord
+
+NAN = float("nan")
+STEADY_WINDOW_S = 5.0  # s, the steady yaw rate is the mean over the plan's last 5 s
+
+
+def _max(v) -> float:
+    return float(np.max(v)) if len(v) else NAN
+
+
+def tracking_metrics(record: FlightRecord, plan_end_s: float, settle: bool = True) -> dict:
+    a = record.arrays()
+    t = a["t_s"]
+    if not len(t):
+        return {k: NAN for k in KEYS} | {"saturated_steps": 0}
+    err = np.linalg.norm(a["ref_pos_ned_m"] - a["pos_ned_m"], axis=1)
+    tracked = t <= plan_end_s
+    after = tracked & (t >= t[0] + 1.0)
+    running = [m - 1 for m in record.running_motors]
+    rpm = a["motor_cmd_rad_s"][after][:, running] * RAD_S_TO_RPM
+    yaw = a["yaw_rate_rad_s"]
+    steady_win = tracked & (t >= plan_end_s - STEADY_WINDOW_S)
+    steady = float(np.mean(yaw[steady_win])) if steady_win.any() else NAN
+    settling, settled = NAN, None
+    if settle and math.isfinite(steady):
+        outside = np.nonzero((np.abs(yaw - steady) > 0.02 * abs(steady)) & tracked)[0]
+        if not len(outside):
+            settling, settled = 0.0, True
+        elif t[outside[-1]] < plan_end_s - STEADY_WINDOW_S:
+            settling, settled = float(t[outside[-1] + 1] - t[0]), True
+        else:  # still leaving the band in the window the steady rate is taken over: it never settles
+            settling, settled = None, False
+    return {
+        "max_position_error_m": _max(err[tracked]),
+        "rms_position_error_m": float(np.sqrt(np.mean(err[tracked] ** 2))) if tracked.any() else NAN,
+        "max_position_error_after_1s_m": _max(err[after]),
+        "max_abs_attitude_error_after_1s_deg": _max(np.degrees(np.abs(a["attitude_error_rad"][after]))),
+        "max_abs_uncontrolled_angle_deg": _max(np.degrees(np.abs(a["uncontrolled_angle_rad"][tracked]))),
+        "steady_yaw_rate_rad_s": steady,
+        "yaw_rate_settling_s": settling,
+        "yaw_rate_settled": settled,
+        "motor_speed_rpm_min": float(np.min(rpm)) if rpm.size else NAN,
+        "motor_speed_rpm_max": float(np.max(rpm)) if rpm.size else NAN,
+        "saturated_steps": int(np.sum(a["saturated"])),
+        "max_position_error_descent_m": _max(err[~tracked]),
+    }
+
+
+KEYS = (
+    "max_position_error_m", "rms_position_error_m", "max_position_error_after_1s_m", "max_abs_attitude_error_after_1s_deg",
+    "max_abs_uncontrolled_angle_deg", "steady_yaw_rate_rad_s", "yaw_rate_settling_s", "motor_speed_rpm_min",
+    "motor_speed_rpm_max", "max_position_error_descent_m",
+)  # fmt: skip

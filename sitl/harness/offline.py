@@ -1,0 +1,338 @@
+"""Offline scenario runner: physics, planner and controller in one process, no sockets.
+
+The controller runs every ``control_period_s`` on a noisy measurement and its
+motor command is held (zero-order hold) over the physics steps in between.
+After the plan, the vehicle descends onto the ground at the landing site; at the
+first ground contact the touchdown is classified, the thrust is ramped down and
+the motors stop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from failsafe.control.controllers import VehicleState, make_controller
+from failsafe.control.planner import PEAK_VELOCITY_FACTOR, Line, Plan
+from failsafe.model.airframe import Airframe
+from failsafe.model.record import FlightRecord
+from failsafe.model.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from sitl.harness.metrics import tracking_metrics
+from sitl.harness.scenario import Scenario
+from sitl.model.config import load_sitl_config
+from sitl.model.physics import (
+    E_WIND,
+    H_LIMIT,
+    X_OMEGA,
+    X_POS,
+    X_QUAT,
+    X_VEL,
+    Environment,
+    Plant,
+    State,
+)
+from sitl.model.touchdown import (  # noqa: F401 - re-exported for existing callers
+    LANDED_MAX_TILT_DEG,
+    LANDED_MAX_VERTICAL_SPEED_M_S,
+    Touchdown,
+    classify_touchdown,
+    gear_contact,
+)
+from sitl.vehicle.autopilot import Autopilot, Measurement
+
+SITL_CONFIG = Path(__file__).resolve().parents[2] / "config" / "sitl.toml"
+DIVERGED_TILT_DEG = 179.0
+DIVERGED_POSITION_ERROR_M = 10.0
+TIMEOUT_MARGIN_S = 10.0
+
+
+def plant_airframe(model: Airframe, sc: Scenario) -> Airframe:
+    """The airframe the physics flies: the controller's model with the scenario's mismatch."""
+    mm = sc.mismatch
+    changes = {
+        "mass_kg": model.mass_kg * mm.mass_scale,
+        "inertia_diag_kg_m2": tuple(i * s for i, s in zip(model.inertia_diag_kg_m2, mm.inertia_scale)),
+    }
+    if mm.motor_time_constant_up_s is not None:
+        changes["motor_time_constant_up_s"] = mm.motor_time_constant_up_s
+        down = mm.motor_time_constant_down_s
+        changes["motor_time_constant_down_s"] = mm.motor_time_constant_up_s if down is None else down
+    elif mm.motor_time_constant_down_s is not None:
+        raise ValueError("mismatch.motor_time_constant_down_s needs mismatch.motor_time_constant_up_s too")
+    return dataclasses.replace(model, **changes)
+
+
+def _sitl_config(path: Path):
+    """config/sitl.toml, read again only when the file changes (a campaign flies thousands of runs)."""
+    return _sitl_config_at(str(path), path.stat().st_mtime_ns)
+
+
+@lru_cache(maxsize=4)
+def _sitl_config_at(path: str, _mtime_ns: int):
+    return load_sitl_config(path)
+
+
+class Sensor:
+    """Truth plus white noise per channel (variances from the scenario)."""
+
+    def __init__(self, sc: Scenario):
+        n = sc.noise
+        self.sd = (
+            math.sqrt(n.pos_variance_m2),
+            math.sqrt(n.vel_variance_m2_s2),
+            math.sqrt(n.att_variance_rad2),
+            math.sqrt(n.omega_variance_rad2_s2),
+        )
+        self.rng = np.random.default_rng(sc.seed)
+        sp, sv, sa, sw = self.sd
+        # position, velocity and body rates: state index, noise draw index and sd per channel
+        self._x_sel = np.r_[X_POS : X_POS + 3, X_VEL : X_VEL + 3, X_OMEGA : X_OMEGA + 3]
+        self._r_sel = np.r_[0:6, 9:12]
+        self._sd = np.array([sp] * 3 + [sv] * 3 + [sw] * 3)
+
+    def measure(self, x: np.ndarray) -> VehicleState:
+        # whole-vector numpy arithmetic, then Python floats: per element the same IEEE
+        # operations (truth + sd * draw) as the scalar form, without numpy scalars downstream
+        sa = self.sd[2]
+        r = self.rng.standard_normal(12)
+        y = (x[self._x_sel] + self._sd * r[self._r_sel]).tolist()
+        q = tuple(x[X_QUAT : X_QUAT + 4].tolist())
+        if sa > 0.0:
+            q = quat_multiply(q, quat_from_rotvec(tuple((sa * r[6:9]).tolist())))
+        return VehicleState((y[0], y[1], y[2]), (y[3], y[4], y[5]), q, (y[6], y[7], y[8]))
+
+
+def _lowest_down_m(xs: list, gear_xy_m: tuple, gear_height_m: float) -> float:
+    """sitl.model.touchdown.lowest_point_down_m on the state as Python floats, the gear points
+    given once: the same operations in the same order, so the same value."""
+    r = quat_to_rotmat(xs[X_QUAT : X_QUAT + 4])
+    z = xs[X_POS + 2]
+    deepest = z
+    for bx, by in gear_xy_m:
+        deepest = max(deepest, z + r[6] * bx + r[7] * by + r[8] * gear_height_m)
+    return deepest
+
+
+def landing_descent(site_ned_m, airframe: Airframe, sc: Scenario) -> Line:
+    """From the end of the plan down to ``overshoot_m`` below first gear contact."""
+    td = sc.touchdown
+    contact_z = td.ground_down_m - airframe.landing_gear_height_m
+    target = (site_ned_m[0], site_ned_m[1], contact_z + td.overshoot_m)
+    depth = target[2] - site_ned_m[2]
+    if depth <= 0.0:
+        raise ValueError(
+            f"touchdown.ground_down_m = {td.ground_down_m} puts the ground above the plan's end "
+            f"(z = {site_ned_m[2]:.3f} m NED); allowed: below it"
+        )
+    duration = PEAK_VELOCITY_FACTOR * depth / td.descent_speed_m_s
+    return Line(tuple(site_ned_m), target, duration)
+
+
+def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = None) -> tuple[dict, FlightRecord]:
+    """Fly ``sc`` offline; return the report dict and the flight record.
+
+    ``controller_hook(controller)`` returns the controller to fly instead (a wrapper around the
+    scenario's, as ``sitl bound`` uses); ``stop_at_s`` ends the flight at that sim time (the
+    outcome is then ``timeout`` unless it touched down before)."""
+    wall0 = time.perf_counter()
+    model = sc.load_airframe()
+    plant_af = plant_airframe(model, sc)
+    gains = sc.load_gains()
+    dt_c = sc.control_period_s
+    n_sub = int(round(dt_c / sc.physics_dt_s))
+    ac = sc.actuation
+    controller = make_controller(sc.controller, model, sc.failed_motor, gains, dt_c, ac.loop_delay_s)
+    if controller_hook is not None:
+        controller = controller_hook(controller)
+    birotor = model.birotor(sc.failed_motor)
+    if sc.plan_source == "daemon":
+        lp = sc.daemon_plan(model)
+        full = lp.plan  # it ends with the daemon's own touchdown descent
+        plan = Plan(full.segments[:-1])  # the tracked part: up to the touchdown descent
+        site = lp.site_ned_m
+    else:
+        plan = sc.build_plan()
+        site = plan.end_ned_m
+        full = Plan(plan.segments + [landing_descent(site, plant_af, sc)])
+
+    st = sc.start
+    q0 = quat_from_euler(*(math.radians(a) for a in st.euler_deg))
+    w_hover = model.hover_motor_speed_birotor_rad_s
+    motors0 = [0.0] * 4
+    if st.reaction_delay_s > 0.0:
+        # healthy hover before the failure: three motors at the quad hover command
+        wq = model.hover_motor_speed_quad_rad_s
+        motors0 = [wq] * 4
+        motors0[sc.failed_motor - 1] = 0.0
+        coasting = st.failure_kind == "motor_off"
+    else:
+        motors0[birotor.plus_motor - 1] = w_hover
+        motors0[birotor.minus_motor - 1] = w_hover
+    autopilot = None
+    if st.reaction_delay_s > 0.0 and st.reaction == "autopilot":
+        autopilot = Autopilot(plant_af, _sitl_config(SITL_CONFIG).autopilot, dt_c)
+        autopilot.armed, autopilot.mode = True, "hold"
+        autopilot.hold_pos = tuple(float(v) for v in st.pos_ned_m)
+        autopilot.yaw_sp = math.radians(st.euler_deg[2])
+    state0 = State(
+        np.array(st.pos_ned_m, float),
+        np.array(st.vel_ned_m_s, float),
+        np.array(q0, float),
+        np.array(st.omega_frd_rad_s, float),
+        np.array(motors0, float),
+    )
+    wind = sc.wind
+    env = Environment(
+        wind_ned_m_s=tuple(wind.wind_ned_m_s), linear_drag_n_s_m=wind.linear_drag_n_s_m, ground=True, ground_down_m=sc.touchdown.ground_down_m
+    )
+    if st.reaction_delay_s > 0.0 and coasting:
+        state0.motor_speed_rad_s[sc.failed_motor - 1] = model.hover_motor_speed_quad_rad_s
+    plant = Plant(plant_af, state0, gyroscopics=sc.gyroscopics, env=env, dt_s=sc.physics_dt_s)
+    if st.reaction_delay_s > 0.0 and coasting:
+        plant.health[sc.failed_motor - 1, H_LIMIT] = 0.0  # undriven: it coasts down with the spin-down lag
+    gust_rng, link_rng = (np.random.default_rng(s) for s in np.random.SeedSequence([sc.seed, 1]).spawn(2))
+    gust_phi = math.exp(-dt_c / wind.gust_time_constant_s)
+    gust_drive = wind.gust_sd_m_s * math.sqrt(1.0 - gust_phi**2)
+    gust = np.zeros(3)
+    jitter_sub = int(round(ac.command_jitter_s / sc.physics_dt_s))
+    last_effect = 0
+    sensor = Sensor(sc)
+    record = FlightRecord(running_motors=(birotor.plus_motor, birotor.minus_motor), controller=sc.controller)
+
+    t_end = full.duration_s + TIMEOUT_MARGIN_S
+    if stop_at_s is not None:
+        t_end = min(t_end, stop_at_s)
+    n_steps = int(math.ceil(t_end / dt_c))
+    delay_steps = int(round(st.reaction_delay_s / dt_c))
+    touchdown: Touchdown | None = None
+    outcome = "timeout"
+    saturated_steps = 0
+    max_sink_m = 0.0
+    cmd = tuple(motors0)
+    ramp_from: tuple | None = None
+    settle_until = math.inf
+    x = plant.x
+    meas_delay_steps = int(round(ac.measurement_delay_s / dt_c))
+    measurements: deque[VehicleState] = deque(maxlen=meas_delay_steps + 1)
+    cmd_delay_sub = int(round(ac.command_delay_s / sc.physics_dt_s))
+    in_flight: deque[tuple[int, tuple]] = deque()  # (physics step it takes effect, command)
+    applied = tuple(motors0)
+    gear_xy_m = tuple((m.pos_frd_m[0], m.pos_frd_m[1]) for m in plant_af.motors)
+    gear_h_m = plant_af.landing_gear_height_m
+    ground_down_m = sc.touchdown.ground_down_m
+    wind_ned = np.asarray(wind.wind_ned_m_s, dtype=float)
+    loss = ac.loss_fraction
+
+    for k in range(n_steps):
+        t = k * dt_c
+        xs = x.tolist()  # the state as Python floats, once per control period
+        if touchdown is None:
+            if _lowest_down_m(xs, gear_xy_m, gear_h_m) >= ground_down_m:  # sitl.model.touchdown.gear_contact
+                vz = xs[X_VEL + 2]
+                tilt = tilt_deg(xs[X_QUAT : X_QUAT + 4])
+                touchdown = Touchdown(t, vz, tilt, tuple(xs[X_POS : X_POS + 3]), classify_touchdown(vz, tilt))
+                outcome = touchdown.outcome
+                settle_until = t + sc.touchdown.thrust_ramp_s + sc.touchdown.settle_s
+        if t >= settle_until:
+            break
+
+        if wind.gust_sd_m_s > 0.0:
+            gust = gust_phi * gust + gust_drive * gust_rng.standard_normal(3)
+            plant.env[E_WIND : E_WIND + 3] = wind_ned + gust
+        if loss > 0.0:  # downlink, then uplink: two draws per period
+            lost = link_rng.random() < loss
+            lost_up = link_rng.random() < loss
+        else:
+            lost = lost_up = False
+        if touchdown is None:
+            setpoint = full.update(t - st.reaction_delay_s)
+            fresh = sensor.measure(x)
+            measurements.append(measurements[-1] if lost and measurements else fresh)  # downlink loss: held
+            meas = measurements[0]  # the oldest kept: meas_delay_steps periods old once full
+            via_link = k >= delay_steps
+            if not via_link:
+                cmd = tuple(motors0)
+                if autopilot is not None:
+                    fractions = autopilot.update(Measurement(t, meas.pos_ned_m, meas.vel_ned_m_s, meas.quat_wxyz, meas.omega_frd_rad_s), False)
+                    cmd = tuple(f * model.motor_speed_max_rad_s for f in fractions)
+                    cmd = tuple(0.0 if i == sc.failed_motor - 1 else c for i, c in enumerate(cmd))
+                out = None
+            else:
+                out = controller.update(t, meas, setpoint)
+                cmd = out.motor_speed_cmd_rad_s
+                saturated_steps += out.saturated
+            pos = tuple(xs[X_POS : X_POS + 3])
+            err = math.dist(pos, setpoint.pos_ned_m)
+            tilt = tilt_deg(xs[X_QUAT : X_QUAT + 4])
+            record.append(
+                t,
+                pos,
+                setpoint.pos_ned_m,
+                out.attitude_error_rad if out else 0.0,
+                out.uncontrolled_angle_rad if out else 0.0,
+                xs[X_OMEGA + 2],
+                cmd,
+                out.saturated if out else False,
+            )
+            max_sink_m = max(max_sink_m, pos[2] - setpoint.pos_ned_m[2])
+            if err > DIVERGED_POSITION_ERROR_M or tilt > DIVERGED_TILT_DEG:
+                outcome = "diverged"
+                break
+        else:
+            # thrust ramp-down after contact, then motors off
+            via_link = True
+            if ramp_from is None:
+                ramp_from = cmd
+            ramp = sc.touchdown.thrust_ramp_s
+            frac = 0.0 if ramp <= 0.0 else max(0.0, 1.0 - (t - touchdown.t_s) / ramp)
+            cmd = tuple(w * math.sqrt(frac) for w in ramp_from)
+        # the command reaches the rotors cmd_delay_sub physics steps later (the failed
+        # vehicle's own autopilot command before engagement acts at once)
+        step0 = k * n_sub
+        if not via_link or (cmd_delay_sub == 0 and jitter_sub == 0 and ac.loss_fraction == 0.0):
+            in_flight.clear()
+            applied = cmd
+        elif not (lost_up and touchdown is None):  # uplink loss: the previous command holds
+            jitter = int(link_rng.integers(0, jitter_sub + 1)) if jitter_sub else 0
+            last_effect = max(last_effect, step0 + cmd_delay_sub + jitter)  # the link keeps the order
+            in_flight.append((last_effect, cmd))
+        done = 0
+        while done < n_sub:
+            while in_flight and in_flight[0][0] <= step0 + done:
+                applied = in_flight.popleft()[1]
+            until = n_sub if not in_flight else min(n_sub, in_flight[0][0] - step0)
+            plant.advance(applied, until - done)
+            done = until
+
+    report = build_report(sc, record, plan, site, touchdown, outcome, saturated_steps, plant.time_s, time.perf_counter() - wall0)
+    report["max_altitude_loss_m"] = max_sink_m
+    return report, record
+
+
+def build_report(
+    sc, record: FlightRecord, plan: Plan, site, touchdown, outcome, saturated_steps, sim_time_s, wall_time_s
+) -> dict:
+    """The scenario report (tracking figures over the plan, see :mod:`sitl.harness.metrics`)."""
+    plan_end = plan.duration_s + sc.start.reaction_delay_s
+    return {
+        "scenario": sc.name,
+        "controller": sc.controller,
+        "gyroscopics": sc.gyroscopics,
+        "mode": "offline",
+        "outcome": outcome,
+        **tracking_metrics(record, plan_end, settle=outcome != "diverged"),
+        "saturated_steps": int(saturated_steps),
+        "touchdown_speed_m_s": touchdown.vertical_speed_m_s if touchdown else float("nan"),
+        "touchdown_tilt_deg": touchdown.tilt_deg if touchdown else float("nan"),
+        "touchdown_position_error_m": math.dist(touchdown.pos_ned_m[:2], site[:2]) if touchdown else float("nan"),
+        "sim_time_s": float(sim_time_s),
+        "wall_time_s": float(wall_time_s),
+        "seed": sc.seed,
+        "failed_motor": sc.failed_motor,
+    }

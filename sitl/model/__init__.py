@@ -1,0 +1,2 @@
+"""The simulated world: model-(1) physics, ground contact and touchdown, and the SITL's configuration.
+"""
