@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/sitl scenario config/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo
+	$(BIN)/sitl scenario sitl/data/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .

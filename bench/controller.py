@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from failsafe.control.controllers import REGISTRY, VehicleState, make_controller
+from failsafe.model.resources import data_dir
 from sitl.harness.scenario import load_scenario
 from sitl.model.physics import Plant, State
 
@@ -22,11 +23,11 @@ TARGET_US = {"paper_pid": 100.0, "reduced_attitude": 50.0}
 
 
 def time_controller(name: str, repeats: int = 3, airframe: str | None = None, delay_s: float = 0.0) -> np.ndarray:
-    sc = load_scenario(ROOT / "config" / "scenarios" / "case_a.toml").with_overrides(
+    sc = load_scenario(data_dir("sitl") / "scenarios" / "case_a.toml").with_overrides(
         controller=name, gyroscopics=GYRO.get(name, "physical")
     )
     if airframe is not None:
-        sc = dataclasses.replace(sc, airframe=str(ROOT / "config" / "airframes" / airframe))
+        sc = dataclasses.replace(sc, airframe=str(data_dir("failsafe") / "airframes" / airframe))
     af = sc.load_airframe()
     plan = sc.build_plan()
     b = af.birotor(sc.failed_motor)

@@ -9,7 +9,7 @@
 2. CPU while monitoring: the real SITL in real time streams its telemetry to the
    real daemon for 20 s; the daemon's CPU time from /proc.
 3. Full-chain lockstep real-time factor of the hover_failure scenario
-   (`sitl scenario config/scenarios/hover_failure.toml`, lockstep), if it exists.
+   (`sitl scenario sitl/data/scenarios/hover_failure.toml`, lockstep), if it exists.
 4. Landing planning time (in the daemon's loop, on the first sample after engagement:
    while it runs no override goes out), for a hover, 3 m/s forward flight and a 1.5 m/s
    sink, against the 10 ms control period.
@@ -32,6 +32,7 @@ import numpy as np
 
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
+from failsafe.model.resources import data_dir
 from sitl.harness.loopback import free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,7 +113,7 @@ def reaction_latency(trials: int = 200) -> np.ndarray:
     (port,) = free_ports(1)
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.Popen(
-            [str(BIN / "failsafe"), "run", "--config", str(ROOT / "config" / "failsafe.toml"), "--connect", f"udpin://127.0.0.1:{port}",
+            [str(BIN / "failsafe"), "run", "--config", str(data_dir("failsafe") / "failsafe.toml"), "--connect", f"udpin://127.0.0.1:{port}",
              "--tlog", f"{tmp}/bench.tlog", "--log-format", "json"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
@@ -157,7 +158,7 @@ def monitoring_cpu(duration_s: float = 20.0) -> tuple[float, float]:
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         fs = subprocess.Popen(
-            [str(BIN / "failsafe"), "run", "--config", str(ROOT / "config" / "failsafe.toml"), "--connect", f"udpin://127.0.0.1:{dport}",
+            [str(BIN / "failsafe"), "run", "--config", str(data_dir("failsafe") / "failsafe.toml"), "--connect", f"udpin://127.0.0.1:{dport}",
              "--tlog", f"{tmp}/cpu.tlog"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
@@ -186,7 +187,7 @@ def lockstep_rtf() -> str:
     from sitl.harness.loopback import run_loopback
     from sitl.harness.scenario import load_scenario
 
-    sc = load_scenario(ROOT / "config" / "scenarios" / "hover_failure.toml")
+    sc = load_scenario(data_dir("sitl") / "scenarios" / "hover_failure.toml")
     with tempfile.TemporaryDirectory() as tmp:
         rep, _ = run_loopback(sc, tmp, lockstep=True, progress=lambda *a: None)
         srep = json.loads((Path(tmp) / "sitl.json").read_text())
@@ -199,7 +200,7 @@ def planning_ms() -> dict[str, tuple[float, float]]:
     from failsafe.core.landing import plan_landing
     from failsafe.core.settings import load_settings
 
-    s = load_settings(ROOT / "config" / "failsafe.toml")
+    s = load_settings(data_dir("failsafe") / "failsafe.toml")
     cases = {"hover": ((0.0, 0.0, -5.0), (0.0, 0.0, 0.0)), "forward 3 m/s": ((0.0, 0.0, -5.0), (3.0, 0.0, 0.0)),
              "sink 1.5 m/s": ((0.0, 0.0, -10.0), (0.0, 0.0, 1.5))}  # fmt: skip
     out = {}

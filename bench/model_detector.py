@@ -24,6 +24,7 @@ import numpy as np
 
 from failsafe.core.settings import load_settings
 from failsafe.model.airframe import load_airframe
+from failsafe.model.resources import data_dir
 from sitl.analysis.detector_study import Flight, failure_case, healthy_flight
 from sitl.model.config import load_sitl_config
 
@@ -62,10 +63,10 @@ def main(argv=None) -> int:
     ap.add_argument("--healthy-s", type=float, default=600.0)
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
-    settings = load_settings(ROOT / "config" / "failsafe.toml").detection.model
-    gains = load_sitl_config(ROOT / "config" / "sitl.toml").autopilot
+    settings = load_settings(data_dir("failsafe") / "failsafe.toml").detection.model
+    gains = load_sitl_config(data_dir("sitl") / "sitl.toml").autopilot
     fast = dataclasses.replace(gains, max_vel_xy_m_s=12.0)  # forward flight up to 10 m/s
-    frames = {n: load_airframe(ROOT / "config" / "airframes" / f"{n}.toml") for n in ("paper", "paper_x")}
+    frames = {n: load_airframe(data_dir("failsafe") / "airframes" / f"{n}.toml") for n in ("paper", "paper_x")}
     summary = {}
     for hz in (100.0, 250.0):
         t0 = time.perf_counter()

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from failsafe.model.airframe import load_airframe
+from failsafe.model.resources import data_dir
 from sitl.model.physics import Plant, State, step
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,7 +99,7 @@ def bench_rotorpy(af, n):
 
 
 def main() -> None:
-    af = dataclasses.replace(load_airframe(ROOT / "config" / "airframes" / "paper.toml"), motor_time_constant_up_s=TAU_S, motor_time_constant_down_s=TAU_S)
+    af = dataclasses.replace(load_airframe(data_dir("failsafe") / "airframes" / "paper.toml"), motor_time_constant_up_s=TAU_S, motor_time_constant_down_s=TAU_S)
     n = int(DURATION_S / DT_S)
     print(
         f"physics benchmark: one vehicle, {DURATION_S:g} s simulated at a {DT_S * 1e3:g} ms RK4 step, motor lag {TAU_S * 1e3:g} ms"

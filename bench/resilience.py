@@ -26,11 +26,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from failsafe.model.resources import data_dir  # noqa: E402
 from sitl.harness.loopback import EventTail, run_loopback  # noqa: E402
 from sitl.harness.relay import Impairment  # noqa: E402
 from sitl.harness.scenario import LinkSpec, load_scenario  # noqa: E402
 
-SCENARIO = ROOT / "config" / "scenarios" / "hover_failure.toml"
+SCENARIO = data_dir("sitl") / "scenarios" / "hover_failure.toml"
 
 
 def events(out: Path) -> list[dict]:
@@ -189,7 +190,7 @@ def blackout_cost(out: Path) -> dict:
         return {}
     resumed = next((e for e in evs if e["event"] == "telemetry_resumed" and e["time_s"] >= stale["sim_time_s"]), None)
     truth = np.load(out / "truth.npy")
-    rows = np.array(ctrl_rows(out / "failsafe.daemon.tlog"))
+    rows = np.array(ctrl_rows(out / "failsafe.tlog"))
     t_ref, z_ref = rows[:, IDX["time_s"]], rows[:, IDX["ref_d_m"]]
     t0 = stale["sim_time_s"]
     t1 = (resumed["time_s"] if resumed else t0) + 2.0

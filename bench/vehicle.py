@@ -50,7 +50,7 @@ def run_sitl(extra: list[str], sim_s: float) -> dict:
             "sitl",
             "run",
             "--start",
-            "config/starts/hover.toml",
+            "sitl/data/starts/hover.toml",
             "--duration",
             str(sim_s),
             "--report",

@@ -10,6 +10,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
+from failsafe.model.resources import data_file, resolve
 from failsafe.model.specs import ConfigError
 
 # The controllers and the physics (numpy, scipy, numba) are imported inside main(), so that
@@ -28,7 +29,7 @@ def seed_arg(text: str) -> int:
     return v
 
 
-DEFAULT_SITL_CONFIG = Path(__file__).resolve().parents[1] / "config" / "sitl.toml"
+DEFAULT_SITL_CONFIG = data_file("sitl", "sitl.toml")
 
 SUMMARY_KEYS = [
     ("outcome", "", "{}"),
@@ -171,7 +172,7 @@ def cmd_min_altitude(args) -> int:
 def cmd_table(args) -> int:
     from sitl.analysis.table import build_table, replace_block
 
-    paths = sorted(Path(args.scenarios).glob("*.toml"))
+    paths = sorted(resolve(args.scenarios).glob("*.toml"))
     if not paths:
         print(f"error: no scenario files in {args.scenarios}", file=sys.stderr)
         return 2
@@ -400,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sitl", description="Birotor failsafe SITL: vehicle simulation and scenario runs.")
     sub = ap.add_subparsers(dest="command", required=True)
     sp = sub.add_parser("scenario", help="run a scenario file and write a report and plots")
-    sp.add_argument("file", help="scenario TOML, e.g. config/scenarios/case_a.toml")
+    sp.add_argument("file", help="scenario TOML, e.g. sitl:scenarios/case_a.toml (a shipped one) or a path")
     sp.add_argument("--offline", action="store_true", help="physics, planner and controller in one process, no sockets")
     sp.add_argument("--controller", choices=sorted(REGISTRY), help="override the scenario's controller")
     sp.add_argument("--gyroscopics", choices=GYROSCOPICS, help="override the rotor-gyroscopics convention")
@@ -411,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--work-dir", help="loopback: folder for the generated configs, logs and flight logs")
     sp.set_defaults(func=cmd_scenario)
     sp = sub.add_parser("min-altitude", help="search the lowest hover altitude from which a loopback failure is survived")
-    sp.add_argument("file", help="a ground-start loopback scenario, e.g. config/scenarios/hover_failure.toml")
+    sp.add_argument("file", help="a ground-start loopback scenario, e.g. sitl:scenarios/hover_failure.toml")
     sp.add_argument("--low", type=float, default=0.6, help="lowest altitude to try, m")
     sp.add_argument("--high", type=float, default=5.0, help="highest altitude to try, m")
     sp.add_argument("--tolerance", type=float, default=0.1, help="bisection stops at this bracket width, m")
@@ -424,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
         "table",
         help="run every scenario with every controller and gyroscopics convention; print (and write) the comparison table",
     )
-    sp.add_argument("--scenarios", default="config/scenarios", help="folder of scenario files")
+    sp.add_argument("--scenarios", default="sitl:scenarios", help="folder of scenario files (default: the shipped %(default)s)")
     sp.add_argument("--readme", help="rewrite the table block in this file (e.g. README.md)")
     sp.add_argument("--loopback", action="store_true", help="also fly each scenario's [loopback] section with the real processes")
     sp.set_defaults(func=cmd_table)
@@ -457,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_montecarlo)
 
     rp = sub.add_parser("run", help="the vehicle process: MAVLink 2 over UDP (PX4 SITL ports), real time or lockstep")
-    rp.add_argument("--config", help="SITL config TOML (default: the repository's config/sitl.toml)")
+    rp.add_argument("--config", help="SITL config TOML (default: the shipped sitl:sitl.toml)")
     rp.add_argument("--lockstep", action="store_true", help="lockstep clock: deterministic, as fast as the participants allow")
     rp.add_argument("--speed", help="real-time mode: sim seconds per wall second (default 1)")
     rp.add_argument("--seed", type=seed_arg, help="override the noise/gust seed")

@@ -16,21 +16,25 @@ import threading
 import time
 from pathlib import Path
 
+from .conftest import SITL_DATA
+
 ROOT = Path(__file__).resolve().parents[1]
-SITL_CONFIG = ROOT / "config" / "sitl.toml"
+SITL_CONFIG = SITL_DATA / "sitl.toml"
 READY = re.compile(r"ready: onboard bind ([\d.]+):(\d+) remote ([\d.]+):(\d+); gcs bind ([\d.]+):(\d+) remote ([\d.]+):(\d+)")
 
 
 def ideal_config(tmp_path: Path, *, noise: bool = True) -> Path:
-    """config/sitl.toml made ideal for exact checks: no rpm noise and no output, estimator or
+    """sitl/data/sitl.toml made ideal for exact checks: no rpm noise and no output, estimator or
     ESC telemetry latency (the shipped file has realistic ones); no sensor noise either
     unless ``noise``."""
     import tomllib
 
     import tomli_w
 
+    from failsafe.model.resources import resolve
+
     cfg = tomllib.loads(SITL_CONFIG.read_text())
-    cfg["vehicle"]["airframe"] = str(SITL_CONFIG.parent / cfg["vehicle"]["airframe"])
+    cfg["vehicle"]["airframe"] = str(resolve(cfg["vehicle"]["airframe"], SITL_CONFIG.parent))
     cfg["vehicle"]["output_latency_s"] = 0.0
     cfg["estimator"] = {"attitude_latency_s": 0.0, "position_latency_s": 0.0}
     cfg["esc"]["telemetry_latency_s"] = 0.0

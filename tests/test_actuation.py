@@ -21,10 +21,10 @@ from failsafe.model.airframe import load_airframe
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import ActuationSpec, load_scenario
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA, SITL_DATA
 
-SCEN = CONFIG / "scenarios"
-GAINS = load_gains("reduced_attitude", CONFIG / "controllers" / "reduced_attitude.toml")
+SCEN = SITL_DATA / "scenarios"
+GAINS = load_gains("reduced_attitude", FAILSAFE_DATA / "controllers" / "reduced_attitude.toml")
 
 
 def fly(name, *, tau_up_s=None, tau_down_s=None, reaction_s=None, command_delay_s=0.0, **start):
@@ -84,7 +84,7 @@ def test_actuated_model_matches_continuous_integration(paper_airframe, tau_s, de
 @pytest.mark.parametrize("tau_s, delay_s", [(0.03, 0.02), (0.05, 0.05), (0.08, 0.02), (0.08, 0.1)])
 def test_lag_aware_design_is_stable_and_tolerates_its_own_lag(airframe, motor, tau_s, delay_s):
     af = dataclasses.replace(
-        load_airframe(CONFIG / "airframes" / airframe), motor_time_constant_up_s=tau_s, motor_time_constant_down_s=tau_s
+        load_airframe(FAILSAFE_DATA / "airframes" / airframe), motor_time_constant_up_s=tau_s, motor_time_constant_down_s=tau_s
     )
     c = make_controller("reduced_attitude", af, motor, GAINS, 0.01, delay_s)
     d = c.design
@@ -207,5 +207,5 @@ def test_paper_cases_with_50ms_lag(name, bound_m):
 @pytest.mark.parametrize("airframe", ["paper.toml", "paper_x.toml"])
 @pytest.mark.parametrize("motor", [1, 2, 3, 4])
 def test_every_failed_motor_with_50ms_lag(airframe, motor):
-    r = _paper_case("case_a", failed_motor=motor, airframe=f"../airframes/{airframe}")
+    r = _paper_case("case_a", failed_motor=motor, airframe=f"failsafe:airframes/{airframe}")
     assert r["outcome"] == "landed" and r["max_position_error_m"] <= 0.001

@@ -23,11 +23,12 @@ from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom
 from failsafe.mavlink.codec import Codec, Imu, Status, Text
 from failsafe.model.specs import ConfigError
 
-from .sitl_proc import ROOT, free_udp_port
+from .conftest import FAILSAFE_DATA
+from .sitl_proc import free_udp_port
 from .test_daemon_input import DaemonProcess
 
-SETTINGS = load_settings(ROOT / "config" / "failsafe.toml")
-AP_SETTINGS = load_settings(ROOT / "config" / "failsafe_ardupilot.toml")
+SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
+AP_SETTINGS = load_settings(FAILSAFE_DATA / "failsafe_ardupilot.toml")
 VEHICLE = new_encoder(1, 1)
 
 
@@ -56,10 +57,10 @@ def test_the_heartbeat_picks_the_adapter():
 
 
 def test_autopilot_key_is_strict(tmp_path):
-    data = tomllib.loads((ROOT / "config" / "failsafe.toml").read_text())
+    data = tomllib.loads((FAILSAFE_DATA / "failsafe.toml").read_text())
     data["link"]["autopilot"] = "betaflight"
-    data["airframe"] = str(ROOT / "config" / "airframes" / "paper_x.toml")
-    data["control"]["gains"] = str(ROOT / "config" / "controllers" / "reduced_attitude.toml")
+    data["airframe"] = str(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+    data["control"]["gains"] = str(FAILSAFE_DATA / "controllers" / "reduced_attitude.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text(tomli_w.dumps(data))
     with pytest.raises(ConfigError, match=r"link\.autopilot.*betaflight"):
@@ -200,7 +201,7 @@ def test_auto_picks_px4_dds_for_a_px4_of_v1_14_or_later_from_its_autopilot_versi
     picks today's MAVLink path, then AUTOPILOT_VERSION v1.16.1 (no SET_ACTUATOR_CONTROL_TARGET since v1.14)
     switches to px4-dds, which asks for EKF2_DELAY_MAX; v1.13.3 stays on the MAVLink path."""
     port = free_udp_port()
-    daemon = DaemonProcess(port, tmp_path / "d.tlog", config=ROOT / "config" / "px4" / "failsafe_px4_dds.toml")
+    daemon = DaemonProcess(port, tmp_path / "d.tlog", config=FAILSAFE_DATA / "failsafe_px4_dds.toml")
     daemon.cmd += ["--autopilot", "auto", "--dds-domain", "231"]  # a domain no PX4 instance of the tests uses
     daemon.start()
     try:

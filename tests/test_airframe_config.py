@@ -6,9 +6,9 @@ import pytest
 from failsafe.model.airframe import Airframe, load_airframe
 from failsafe.model.specs import ConfigError, from_dict
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA
 
-PAPER = CONFIG / "airframes" / "paper.toml"
+PAPER = FAILSAFE_DATA / "airframes" / "paper.toml"
 
 
 def paper_dict():
@@ -41,7 +41,7 @@ def test_x_frame_pairs(paper_x_airframe, motor, opposite):
 
 
 def test_every_value_has_unit_and_source_comment():
-    for path in (CONFIG / "airframes").glob("*.toml"):
+    for path in (FAILSAFE_DATA / "airframes").glob("*.toml"):
         for line in path.read_text().splitlines():
             code = line.split("#")[0].strip()
             if "=" in code and not code.startswith("name"):

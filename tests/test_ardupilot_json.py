@@ -32,8 +32,10 @@ from sitl.backends.ardupilot_json import (
 )
 from sitl.model.config import NoiseConfig
 
+from .conftest import SITL_DATA
+
 ROOT = Path(__file__).resolve().parents[1]
-PARM = ROOT / "config" / "ardupilot" / "birotor_quad.parm"
+PARM = SITL_DATA / "ardupilot" / "birotor_quad.parm"
 
 
 @pytest.fixture(scope="module")

@@ -17,11 +17,11 @@ from failsafe.core.settings import load_settings
 from failsafe.core.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, Sample, StateAssembler
 from failsafe.model.airframe import load_airframe
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA
 
-SETTINGS = load_settings(CONFIG / "failsafe.toml")
-AIRFRAME = load_airframe(CONFIG / "airframes" / "paper_x.toml")
-GAINS = load_gains("reduced_attitude", CONFIG / "controllers" / "reduced_attitude.toml")
+SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
+AIRFRAME = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+GAINS = load_gains("reduced_attitude", FAILSAFE_DATA / "controllers" / "reduced_attitude.toml")
 LEVEL = (1.0, 0.0, 0.0, 0.0)
 
 
@@ -515,7 +515,7 @@ def test_there_is_always_a_plan(pos, vel):
 
 # ---- touchdown on an estimator that misreads the ground, and the model detector near the ground ----------
 
-PX4_DDS_SETTINGS = load_settings(CONFIG / "px4" / "failsafe_px4_dds.toml")
+PX4_DDS_SETTINGS = load_settings(FAILSAFE_DATA / "failsafe_px4_dds.toml")
 
 
 def _descending_px4_machine():

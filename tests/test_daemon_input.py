@@ -42,11 +42,12 @@ from failsafe.daemon.tlog import read_tlog
 from failsafe.mavlink import PX4_AUTO_SUB_MODE, PX4_MAIN_MODE, dialect, new_encoder, new_parser, parse_datagram, px4_custom_mode
 from failsafe.model.airframe import load_airframe
 
+from .conftest import FAILSAFE_DATA
 from .sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
 
 d = dialect
-DAEMON_CONFIG = ROOT / "config" / "failsafe.toml"
-AIRFRAME = load_airframe(ROOT / "config" / "airframes" / "paper_x.toml")  # the shipped config's airframe
+DAEMON_CONFIG = FAILSAFE_DATA / "failsafe.toml"
+AIRFRAME = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")  # the shipped config's airframe
 VEHICLE = (1, 1)
 DAEMON_ID = (1, 191)
 HOLD = px4_custom_mode(PX4_MAIN_MODE["AUTO"], PX4_AUTO_SUB_MODE["LOITER"])
@@ -718,7 +719,7 @@ def run_cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
 
 @pytest.fixture
 def config_copy(tmp_path):
-    """``write(edit)``: a copy of config/failsafe.toml, edited by ``edit(data)``, with its paths made absolute."""
+    """``write(edit)``: a copy of failsafe/data/failsafe.toml, edited by ``edit(data)``, with its paths made absolute."""
     data = tomllib.loads(DAEMON_CONFIG.read_text())
     base = DAEMON_CONFIG.parent
     data["airframe"] = str(base / data["airframe"])

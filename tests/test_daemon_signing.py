@@ -14,7 +14,7 @@ from failsafe.mavlink import new_parser, parse_datagram
 from failsafe.mavlink.codec import sign
 from sitl.harness.loopback import free_port
 
-from .conftest import CONFIG, ROOT
+from .conftest import FAILSAFE_DATA, ROOT
 
 sys.path.insert(0, str(ROOT / "bench"))
 from daemon import Vehicle  # noqa: E402  (the benchmark's vehicle stimulus)
@@ -25,9 +25,9 @@ WRONG = bytes(32)
 
 @pytest.fixture
 def signed_daemon(tmp_path):
-    cfg = tomllib.loads((CONFIG / "failsafe.toml").read_text())
-    cfg["airframe"] = str(CONFIG / "airframes" / "paper_x.toml")
-    cfg["control"]["gains"] = str(CONFIG / "controllers" / "reduced_attitude.toml")
+    cfg = tomllib.loads((FAILSAFE_DATA / "failsafe.toml").read_text())
+    cfg["airframe"] = str(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+    cfg["control"]["gains"] = str(FAILSAFE_DATA / "controllers" / "reduced_attitude.toml")
     cfg["link"]["signing_key_hex"] = KEY.hex()
     path = tmp_path / "failsafe.toml"
     path.write_text(tomli_w.dumps(cfg))

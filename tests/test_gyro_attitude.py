@@ -11,6 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from failsafe.core import gyro_attitude as ga
 
+from .conftest import FAILSAFE_DATA
+
 
 def _scipy(q_wxyz) -> Rotation:
     w, x, y, z = q_wxyz
@@ -94,9 +96,8 @@ def test_unusable_inputs_are_refused_by_name(call, match):
 def _adapter(**px4_dds):
     from failsafe.adapters import make_adapter
     from failsafe.core.settings import load_settings
-    from sitl.backends.px4_hil import DEFAULT_CONFIG
 
-    s = load_settings(DEFAULT_CONFIG.parent / "failsafe_px4_dds.toml")
+    s = load_settings(FAILSAFE_DATA / "failsafe_px4_dds.toml")
     return make_adapter("px4-dds", replace(s, px4_dds=replace(s.px4_dds, **px4_dds)))
 
 

@@ -145,11 +145,7 @@ def test_sitl_run_sends_the_imu_at_250_hz(tmp_path):
     text = SITL_CONFIG.read_text()
     assert "highres_imu_hz = 100.0" in text
     cfg = tmp_path / "sitl_250.toml"
-    cfg.write_text(
-        text.replace("highres_imu_hz = 100.0", "highres_imu_hz = 250.0").replace(
-            '"airframes/', f'"{SITL_CONFIG.parent}/airframes/'
-        )
-    )
+    cfg.write_text(text.replace("highres_imu_hz = 100.0", "highres_imu_hz = 250.0"))  # its airframe is a shipped file
     gcs, onboard = MavClient(245, 190), MavClient(1, 191)
     sitl = SitlProcess(onboard_remote=onboard.port, gcs_remote=gcs.port, config=cfg)
     try:

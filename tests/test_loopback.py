@@ -22,9 +22,9 @@ from sitl.harness.loopback import BIN, EventTail, Ports, Processes, failsafe_con
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import load_scenario
 
-from .conftest import CONFIG
+from .conftest import SITL_DATA
 
-SCEN = CONFIG / "scenarios"
+SCEN = SITL_DATA / "scenarios"
 pytestmark = pytest.mark.slow
 
 
@@ -64,7 +64,7 @@ def test_motor_off_is_acted_on_at_once(hover_paper):
 
 def test_flight_log_is_a_tlog_and_plots(hover_paper, tmp_path):
     _, _, out = hover_paper
-    tlog = out / "failsafe.daemon.tlog"
+    tlog = out / "failsafe.tlog"
     dump = subprocess.run([str(BIN / "mavlogdump.py"), "--types", "HEARTBEAT,SET_ACTUATOR_CONTROL_TARGET", str(tlog)],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert dump.returncode == 0

@@ -20,9 +20,9 @@ from sitl.harness.loopback import (
 from sitl.harness.scenario import MismatchSpec, load_scenario
 from sitl.model.config import load_sitl_config
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA, SITL_DATA
 
-SCEN = CONFIG / "scenarios"
+SCEN = SITL_DATA / "scenarios"
 
 
 def scenario(name):
@@ -49,7 +49,7 @@ def test_mismatch_is_flown_by_the_sitl_and_not_told_to_the_daemon(tmp_path):
     assert plant.mass_kg == pytest.approx(1.1 * model.mass_kg)
     assert plant.inertia_diag_kg_m2 == pytest.approx((1.2 * 3.4e-3, 0.8 * 3.4e-3, 4.7e-3))
     assert dataclasses.replace(plant, mass_kg=model.mass_kg, inertia_diag_kg_m2=model.inertia_diag_kg_m2) == model
-    assert load_airframe(CONFIG / "airframes" / "paper.toml") == model  # the daemon's file is untouched
+    assert load_airframe(FAILSAFE_DATA / "airframes" / "paper.toml") == model  # the daemon's file is untouched
 
 
 def test_lockstep_ground_start_holds_for_the_takeoff_and_the_injection(tmp_path):
@@ -82,7 +82,7 @@ def test_paper_cases_fly_the_ideal_vehicle_and_the_product_case_a_realistic_one(
         cfg = load_sitl_config(sitl_config(scenario(name), Ports(1, 2, 3, 4), tmp_path))
         assert cfg.vehicle.output_latency_s == 0.0 and cfg.esc.telemetry_latency_s == 0.0
         assert cfg.estimator.attitude_latency_s == cfg.estimator.position_latency_s == 0.0
-    shipped = tomllib.loads((CONFIG / "sitl.toml").read_text())
+    shipped = tomllib.loads((SITL_DATA / "sitl.toml").read_text())
     cfg = load_sitl_config(sitl_config(scenario("hover_failure"), Ports(1, 2, 3, 4), tmp_path))
     assert cfg.vehicle.output_latency_s == shipped["vehicle"]["output_latency_s"] > 0.0
     assert cfg.esc.telemetry_latency_s > 0.0 and cfg.estimator.position_latency_s > 0.0

@@ -20,11 +20,13 @@ from failsafe.model.specs import ConfigError
 from sitl.analysis.detector_study import Flight, failure_case, healthy_flight
 from sitl.model.config import load_sitl_config
 
+from .conftest import FAILSAFE_DATA, SITL_DATA
+
 ROOT = Path(__file__).resolve().parent.parent
-SETTINGS = load_settings(ROOT / "config" / "failsafe.toml")
+SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
 MODEL = SETTINGS.detection.model
-GAINS = load_sitl_config(ROOT / "config" / "sitl.toml").autopilot
-FRAMES = {n: load_airframe(ROOT / "config" / "airframes" / f"{n}.toml") for n in ("paper", "paper_x")}
+GAINS = load_sitl_config(SITL_DATA / "sitl.toml").autopilot
+FRAMES = {n: load_airframe(FAILSAFE_DATA / "airframes" / f"{n}.toml") for n in ("paper", "paper_x")}
 # the plant differs from the detector's model: heavier, more inertia, slower motors
 MISMATCH = dict(mass_scale=1.08, inertia_scale=1.15, motor_time_constant_up_s=0.05, motor_time_constant_down_s=0.08)
 
@@ -95,9 +97,9 @@ def test_fusion_first_source_wins_both_logged():
 
 
 def test_unknown_model_key_is_rejected(tmp_path):
-    text = (ROOT / "config" / "failsafe.toml").read_text().replace("[detection.model]\n", "[detection.model]\nthreshold = 1\n")
+    text = (FAILSAFE_DATA / "failsafe.toml").read_text().replace("[detection.model]\n", "[detection.model]\nthreshold = 1\n")
     p = tmp_path / "failsafe.toml"
-    p.write_text(text.replace('"airframes/', f'"{ROOT}/config/airframes/').replace('"controllers/', f'"{ROOT}/config/controllers/'))
+    p.write_text(text.replace('"airframes/', '"failsafe:airframes/').replace('"controllers/', '"failsafe:controllers/'))
     with pytest.raises(ConfigError, match="threshold"):
         load_settings(p)
 
@@ -111,7 +113,7 @@ def test_loopback_hover_failure_lands_on_the_model_detector_alone(tmp_path):
     from sitl.harness.loopback import run_loopback
     from sitl.harness.scenario import load_scenario
 
-    sc = load_scenario(ROOT / "config" / "scenarios" / "hover_failure.toml")
+    sc = load_scenario(SITL_DATA / "scenarios" / "hover_failure.toml")
     lb = dataclasses.replace(
         sc.loopback,
         sitl={"esc": {"telemetry": "none"}},

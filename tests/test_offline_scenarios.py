@@ -11,9 +11,9 @@ import pytest
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import load_scenario
 
-from .conftest import CONFIG
+from .conftest import SITL_DATA
 
-SCEN = CONFIG / "scenarios"
+SCEN = SITL_DATA / "scenarios"
 
 
 def run(name, **over):
@@ -127,11 +127,7 @@ def test_cli_writes_report_and_plots(tmp_path):
 def test_cli_bad_scenario_names_field(tmp_path):
     bad = tmp_path / "bad.toml"
     text = (SCEN / "case_a.toml").read_text().replace("control_period_s = 0.01", "control_period_s = -0.01")
-    bad.write_text(
-        text.replace('"../airframes/paper.toml"', f'"{CONFIG}/airframes/paper.toml"').replace(
-            '"../controllers"', f'"{CONFIG}/controllers"'
-        )
-    )
+    bad.write_text(text)  # its airframe and gains are the shipped ones (failsafe:...), found from anywhere
     proc = subprocess.run([sys.executable, "-m", "sitl", "scenario", str(bad), "--offline"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "control_period_s = -0.01 is out of range" in proc.stderr

@@ -21,8 +21,10 @@ from failsafe.mavlink.codec import overrides_refused
 from tests.sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
 from tests.test_daemon_input import DaemonProcess, Vehicle
 
+from .conftest import FAILSAFE_DATA, SITL_DATA
+
 BIN = ROOT / ".venv" / "bin"
-HOVER = str(ROOT / "config" / "starts" / "hover.toml")
+HOVER = str(SITL_DATA / "starts" / "hover.toml")
 DAEMON_COMPONENT = 191
 
 
@@ -47,7 +49,7 @@ def flight(tmp_path_factory):
     GCS on the SITL's GCS port injects motor 2's failure and listens until the failsafe is done."""
     tmp = tmp_path_factory.mktemp("flight")
     dport = free_udp_port()
-    daemon = DaemonProcess(dport, tmp / "failsafe.daemon.tlog")
+    daemon = DaemonProcess(dport, tmp / "failsafe.tlog")
     daemon.cmd += ["--lockstep", "--name", "hover10_motor2"]
     sitl = SitlProcess("--lockstep", "--start", HOVER, "--param", "SYS_FAILURE_EN=1",
                        onboard_remote=dport, gcs_remote=free_udp_port())  # fmt: skip
@@ -78,7 +80,7 @@ def flight(tmp_path_factory):
         sitl.stop()
         daemon.stop()
         gcs.close()
-    return {"seen": seen, "daemon": daemon, "sitl": sitl, "tlog": tmp / "failsafe.daemon.tlog"}
+    return {"seen": seen, "daemon": daemon, "sitl": sitl, "tlog": tmp / "failsafe.tlog"}
 
 
 @pytest.mark.slow
@@ -191,7 +193,7 @@ def daemon_tlog(tmp_path_factory):
     """A .tlog the real daemon wrote while a vehicle peer sent it 0.5 s of hover telemetry."""
     tmp = tmp_path_factory.mktemp("tlog")
     port = free_udp_port()
-    daemon = DaemonProcess(port, tmp / "failsafe.daemon.tlog")
+    daemon = DaemonProcess(port, tmp / "failsafe.tlog")
     v = Vehicle(port)
     try:
         daemon.start()
@@ -199,7 +201,7 @@ def daemon_tlog(tmp_path_factory):
     finally:
         daemon.stop()
         v.close()
-    return tmp / "failsafe.daemon.tlog"
+    return tmp / "failsafe.tlog"
 
 
 def _run(*argv, timeout=120):
@@ -261,7 +263,7 @@ def _closed_stdout(*argv):
 
 
 def test_failsafe_airframe_into_a_closed_pipe_is_one_line():
-    p = _closed_stdout(str(BIN / "failsafe"), "airframe", "config/airframes/paper.toml")
+    p = _closed_stdout(str(BIN / "failsafe"), "airframe", "failsafe/data/airframes/paper.toml")
     assert p.returncode == 141, p.stderr
     assert p.stderr.strip() == "failsafe: output closed early (broken pipe), stopped"
 
@@ -274,7 +276,7 @@ def test_failsafe_plot_missing_file_is_one_line(tmp_path):
 
 # ---- failsafe airframe judges flyability ---------------------------------------------------------
 def _variant(tmp_path, key: str, value: str):
-    text = (ROOT / "config" / "airframes" / "paper_x.toml").read_text()
+    text = (FAILSAFE_DATA / "airframes" / "paper_x.toml").read_text()
     lines = [f"{key} = {value}" if line.startswith(f"{key} ") else line for line in text.splitlines()]
     path = tmp_path / f"{key}.toml"
     path.write_text("\n".join(lines) + "\n")
@@ -285,8 +287,8 @@ def test_flyability_of_the_paper_vehicle_and_of_two_that_cannot_hover_as_birotor
     from failsafe.model.airframe import load_airframe
     from failsafe.model.flyability import flyability, load_limits
 
-    limits = load_limits(ROOT / "config" / "flyability.toml")
-    assert all(c.ok for c in flyability(load_airframe(ROOT / "config" / "airframes" / "paper_x.toml"), limits))
+    limits = load_limits(FAILSAFE_DATA / "flyability.toml")
+    assert all(c.ok for c in flyability(load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml"), limits))
     slow = {c.name: c for c in flyability(load_airframe(_variant(tmp_path, "motor_speed_max_rad_s", "300.0")), limits)}
     assert not slow["quad_hover"].ok and "needs 404 rad/s" in slow["quad_hover"].text
     assert not slow["birotor_thrust_to_weight"].ok and "0.275" in slow["birotor_thrust_to_weight"].text
@@ -309,13 +311,13 @@ def test_failsafe_airframe_exits_1_with_the_reason(tmp_path, key, value, reason)
 
 def test_failsafe_airframe_passes_the_shipped_airframes():
     for name in ("paper.toml", "paper_x.toml"):
-        r = _run(str(BIN / "failsafe"), "airframe", f"config/airframes/{name}")
+        r = _run(str(BIN / "failsafe"), "airframe", f"failsafe/data/airframes/{name}")
         assert r.returncode == 0, r.stdout + r.stderr
         assert "can hover as a birotor after a motor failure" in r.stdout
 
 
 def test_failsafe_design_runs_as_a_command():
-    r = _run(str(BIN / "failsafe"), "design", "--airframe", "config/airframes/paper.toml")
+    r = _run(str(BIN / "failsafe"), "design", "--airframe", "failsafe/data/airframes/paper.toml")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "stable over thrust 0.8-1.2 and mass +-10%: yes" in r.stdout
 
@@ -401,8 +403,8 @@ def test_auto_disarm_after_landing_outside_land_mode():
     from sitl.model.config import load_sitl_config, load_start
     from sitl.vehicle.core import Vehicle as SimVehicle
 
-    cfg = load_sitl_config(ROOT / "config" / "sitl.toml")
-    start = dataclasses.replace(load_start(ROOT / "config" / "starts" / "hover.toml"), pos_ned_m=(0.0, 0.0, -0.5))
+    cfg = load_sitl_config(SITL_DATA / "sitl.toml")
+    start = dataclasses.replace(load_start(SITL_DATA / "starts" / "hover.toml"), pos_ned_m=(0.0, 0.0, -0.5))
     v = SimVehicle(cfg.replace(start=start))
     low = (0.62,) * 4  # 93 % of the hover thrust: it sinks onto the ground at about 0.7 m/s
     v.set_override(low)
@@ -491,7 +493,7 @@ def test_failsafe_run_logs_sigint_as_sigint_and_exits_130(tmp_path):
 def test_ctrl_c_in_sitl_scenario_stops_the_children(tmp_path):
     """Ctrl-C in a loopback scenario while MAVSDK takes off: one line, exit 130, sitl and failsafe stopped."""
     work = tmp_path / "work"
-    p = subprocess.Popen([str(BIN / "sitl"), "scenario", "config/scenarios/hover_failure.toml", "--work-dir", str(work)],
+    p = subprocess.Popen([str(BIN / "sitl"), "scenario", "sitl/data/scenarios/hover_failure.toml", "--work-dir", str(work)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                          preexec_fn=ctrl_c_as_at_a_terminal)  # fmt: skip
     try:
@@ -532,8 +534,8 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("cmd", [["scenario", "config/scenarios/case_a.toml", "--offline"], ["run"],
-                                 ["min-altitude", "config/scenarios/hover_failure.toml"]])  # fmt: skip
+@pytest.mark.parametrize("cmd", [["scenario", "sitl/data/scenarios/case_a.toml", "--offline"], ["run"],
+                                 ["min-altitude", "sitl/data/scenarios/hover_failure.toml"]])  # fmt: skip
 def test_negative_seed_names_the_flag(cmd):
     r = _run(str(BIN / "sitl"), *cmd, "--seed", "-5")
     assert r.returncode == 2
@@ -541,7 +543,7 @@ def test_negative_seed_names_the_flag(cmd):
 
 
 def test_sitl_table_shows_a_counter_each_result_and_an_eta(tmp_path):
-    (tmp_path / "case_a.toml").symlink_to(ROOT / "config" / "scenarios" / "case_a.toml")
+    (tmp_path / "case_a.toml").symlink_to(SITL_DATA / "scenarios" / "case_a.toml")
     r = _run(str(BIN / "sitl"), "table", "--scenarios", str(tmp_path))
     assert r.returncode == 0, r.stderr
     lines = [x for x in r.stdout.splitlines() if x.startswith("[")]
@@ -554,7 +556,7 @@ def test_case_b_yaw_rate_never_settles_and_says_so():
     from sitl.harness.offline import run_offline
     from sitl.harness.scenario import load_scenario
 
-    r, _ = run_offline(load_scenario(ROOT / "config" / "scenarios" / "case_b.toml"))
+    r, _ = run_offline(load_scenario(SITL_DATA / "scenarios" / "case_b.toml"))
     assert r["yaw_rate_settling_s"] is None and r["yaw_rate_settled"] is False
-    a, _ = run_offline(load_scenario(ROOT / "config" / "scenarios" / "case_a.toml"))
+    a, _ = run_offline(load_scenario(SITL_DATA / "scenarios" / "case_a.toml"))
     assert a["yaw_rate_settled"] is True and a["yaw_rate_settling_s"] <= 1.0

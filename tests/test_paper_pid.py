@@ -13,9 +13,9 @@ from failsafe.model.rotation import euler_from_rotmat, quat_from_euler
 from sitl.model.physics import State, derivative
 
 from . import euler_model
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA
 
-GAINS = load_gains("paper_pid", CONFIG / "controllers" / "paper_pid.toml")
+GAINS = load_gains("paper_pid", FAILSAFE_DATA / "controllers" / "paper_pid.toml")
 
 STATES = [
     ((0.1, -0.2, 0.7), (0.4, -1.1, 7.3)),

@@ -32,10 +32,10 @@ from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder
 from failsafe.model.airframe import load_airframe
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA
 
-SETTINGS = load_settings(CONFIG / "failsafe.toml")
-AIRFRAME = load_airframe(CONFIG / "airframes" / "paper_x.toml")
+SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
+AIRFRAME = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
 WMAX = AIRFRAME.motor_speed_max_rad_s
 PROP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -73,7 +73,7 @@ def test_planner_is_finite_and_bounded_or_says_why(pos, vel, t):
 
 # ---- controllers -------------------------------------------------------------------------------
 CONTROLLERS = {
-    name: make_controller(name, AIRFRAME, 2, load_gains(name, CONFIG / "controllers" / f"{name}.toml"), 0.01)
+    name: make_controller(name, AIRFRAME, 2, load_gains(name, FAILSAFE_DATA / "controllers" / f"{name}.toml"), 0.01)
     for name in ("reduced_attitude", "paper_pid")
 }
 

@@ -18,6 +18,8 @@ from sitl.backends.px4_hil import (
 )
 from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS
 
+from .conftest import FAILSAFE_DATA
+
 
 @pytest.fixture(scope="module")
 def cfg():
@@ -147,7 +149,7 @@ def test_px4_sim_refuses_a_bad_fail_at_naming_the_flag():
 
 # ---- the px4-dds adapter (failsafe/adapters/px4_dds.py) --------------------------------------------
 
-DDS_CONFIG = DEFAULT_CONFIG.parent / "failsafe_px4_dds.toml"
+DDS_CONFIG = FAILSAFE_DATA / "failsafe_px4_dds.toml"
 
 
 def _dds_settings(**px4_dds):

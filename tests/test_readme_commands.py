@@ -19,7 +19,7 @@ import pytest
 
 from sitl.harness.loopback import BIN
 
-from .conftest import CONFIG, ROOT
+from .conftest import ROOT, SITL_DATA
 
 README = (ROOT / "README.md").read_text()
 
@@ -42,7 +42,7 @@ def test_help(tool):
 
 @pytest.mark.parametrize("airframe", ["paper.toml", "paper_x.toml"])
 def test_failsafe_airframe(airframe):
-    r = run(str(BIN / "failsafe"), "airframe", f"config/airframes/{airframe}")
+    r = run(str(BIN / "failsafe"), "airframe", f"failsafe/data/airframes/{airframe}")
     assert r.returncode == 0, r.stderr
     assert "birotor thrust-to-weight 1.214" in r.stdout
     assert "steady birotor spin" in r.stdout
@@ -51,9 +51,9 @@ def test_failsafe_airframe(airframe):
 @pytest.mark.parametrize(
     "args",
     [
-        ["--airframe", "config/airframes/paper.toml"],
-        ["--airframe", "config/airframes/paper_x.toml", "--failed-motor", "1", "--control-period", "0.01", "--loop-delay", "0.05"],
-        ["--airframe", "config/airframes/paper_x.toml", "--gains", "config/controllers/reduced_attitude.toml", "--failed-motor", "3"],
+        ["--airframe", "failsafe/data/airframes/paper.toml"],
+        ["--airframe", "failsafe/data/airframes/paper_x.toml", "--failed-motor", "1", "--control-period", "0.01", "--loop-delay", "0.05"],
+        ["--airframe", "failsafe/data/airframes/paper_x.toml", "--gains", "failsafe/data/controllers/reduced_attitude.toml", "--failed-motor", "3"],
     ],
 )
 def test_failsafe_design(args):
@@ -69,7 +69,7 @@ def test_failsafe_design(args):
 
 def test_sitl_scenario_offline_with_every_documented_flag(tmp_path):
     r = run(
-        str(BIN / "sitl"), "scenario", "config/scenarios/case_a.toml", "--offline",
+        str(BIN / "sitl"), "scenario", "sitl/data/scenarios/case_a.toml", "--offline",
         "--controller", "paper_pid", "--gyroscopics", "paper", "--seed", "0",
         "--report", str(tmp_path / "case_a.json"), "--plots", str(tmp_path / "case_a"),
     )  # fmt: skip
@@ -84,7 +84,7 @@ def test_sitl_table_rewrites_the_readme_block(tmp_path):
     scen = tmp_path / "scenarios"
     scen.mkdir()
     for name in ("case_a.toml", "hover_transient.toml"):
-        text = (CONFIG / "scenarios" / name).read_text().replace('"../', f'"{CONFIG}/')
+        text = (SITL_DATA / "scenarios" / name).read_text()
         (scen / name).write_text(text)
     readme = tmp_path / "README.md"
     shutil.copy(ROOT / "README.md", readme)
@@ -98,7 +98,7 @@ def test_sitl_table_rewrites_the_readme_block(tmp_path):
 @pytest.mark.slow
 def test_sitl_min_altitude(tmp_path):
     r = run(
-        str(BIN / "sitl"), "min-altitude", "config/scenarios/hover_failure.toml",
+        str(BIN / "sitl"), "min-altitude", "sitl/data/scenarios/hover_failure.toml",
         "--low", "1.0", "--high", "3.0", "--tolerance", "1.5", "--work-dir", str(tmp_path), timeout=900,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
@@ -120,9 +120,9 @@ def test_sitl_envelope_rewrites_the_readme_block(tmp_path):
 def test_make_demo_command_lands(tmp_path):
     """`make demo` runs exactly this: the quad-X hover failure with its motor lag, in wind, in loopback."""
     makefile = (ROOT / "Makefile").read_text()
-    assert "sitl scenario config/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo" in makefile
+    assert "sitl scenario sitl/data/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo" in makefile
     r = run(
-        str(BIN / "sitl"), "scenario", "config/scenarios/hover_failure_x.toml",
+        str(BIN / "sitl"), "scenario", "sitl/data/scenarios/hover_failure_x.toml",
         "--report", str(tmp_path / "demo.json"), "--plots", str(tmp_path), "--work-dir", str(tmp_path / "run"), timeout=900,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]

@@ -14,10 +14,10 @@ from failsafe.model.airframe import load_airframe
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import MismatchSpec, StartSpec, load_scenario
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA, SITL_DATA
 
-SCEN = CONFIG / "scenarios"
-GAINS_PATH = CONFIG / "controllers" / "reduced_attitude.toml"
+SCEN = SITL_DATA / "scenarios"
+GAINS_PATH = FAILSAFE_DATA / "controllers" / "reduced_attitude.toml"
 GAINS = load_gains("reduced_attitude", GAINS_PATH)
 
 
@@ -86,7 +86,7 @@ def test_inertia_mismatch_every_corner(corner):
 @pytest.mark.parametrize("airframe", ["paper.toml", "paper_x.toml"])
 @pytest.mark.parametrize("motor", [1, 2, 3, 4])
 def test_every_failed_motor_both_frames(airframe, motor):
-    r, _ = fly("case_a", failed_motor=motor, airframe=f"../airframes/{airframe}")
+    r, _ = fly("case_a", failed_motor=motor, airframe=f"failsafe:airframes/{airframe}")
     assert r["outcome"] == "landed"
     assert r["max_position_error_m"] <= 0.002
 
@@ -117,7 +117,7 @@ def test_paper_pid_still_reproduces_case_a_under_paper_gyroscopics():
 @pytest.mark.parametrize("airframe", ["paper.toml", "paper_x.toml"])
 @pytest.mark.parametrize("motor", [1, 2, 3, 4])
 def test_design_eigenvalues_stable(airframe, motor):
-    af = load_airframe(CONFIG / "airframes" / airframe)
+    af = load_airframe(FAILSAFE_DATA / "airframes" / airframe)
     c = make_controller("reduced_attitude", af, motor, GAINS, 0.01)
     d = c.design
     assert np.max(np.abs(np.linalg.eigvals(d.ad - d.bd @ d.k))) < 1.0

@@ -21,6 +21,7 @@ import pytest
 from failsafe.model.specs import ConfigError
 from sitl.harness.relay import Impairment, Relay, parse_impairment
 
+from .conftest import SITL_DATA
 from .sitl_proc import ROOT
 
 
@@ -189,16 +190,14 @@ def test_sitl_relay_command():
 
 
 # ---- [loopback.link]: the relay on the onboard link of real loopback runs ---------------------------
-HOVER = ROOT / "config" / "scenarios" / "hover_failure.toml"
+HOVER = SITL_DATA / "scenarios" / "hover_failure.toml"
 
 
 def _with_link(tmp_path, table: str):
     from sitl.harness.scenario import load_scenario
 
     path = tmp_path / "scenario.toml"
-    text = HOVER.read_text().replace('airframe = "../airframes/', f'airframe = "{HOVER.parent.parent}/airframes/')
-    text = text.replace('controllers_dir = "../controllers"', f'controllers_dir = "{HOVER.parent.parent}/controllers"')
-    path.write_text(text + "\n" + table)
+    path.write_text(HOVER.read_text() + "\n" + table)  # its airframe and gains are shipped files (failsafe:...)
     return load_scenario(path)
 
 

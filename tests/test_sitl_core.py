@@ -14,9 +14,9 @@ from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Environme
 from sitl.vehicle.autopilot import Allocator
 from sitl.vehicle.core import RAD_S_TO_RPM, Vehicle
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA, SITL_DATA
 
-SITL_TOML = CONFIG / "sitl.toml"
+SITL_TOML = SITL_DATA / "sitl.toml"
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def base_cfg():
 
 def quiet(cfg):
     """An ideal vehicle for exact checks: no sensor or rpm noise, and no output, estimator or
-    ESC telemetry latency (config/sitl.toml has realistic ones)."""
+    ESC telemetry latency (sitl/data/sitl.toml has realistic ones)."""
     n = dataclasses.replace(
         cfg.noise, pos_variance_m2=0.0, vel_variance_m2_s2=0.0, att_variance_rad2=0.0, omega_variance_rad2_s2=0.0
     )
@@ -328,7 +328,7 @@ def test_config_errors_name_the_field(tmp_path):
     text = SITL_TOML.read_text()
     bad = tmp_path / "sitl.toml"
     (tmp_path / "airframes").mkdir()
-    (tmp_path / "airframes" / "paper_x.toml").write_text((CONFIG / "airframes" / "paper_x.toml").read_text())
+    (tmp_path / "airframes" / "paper_x.toml").write_text((FAILSAFE_DATA / "airframes" / "paper_x.toml").read_text())
     bad.write_text(text.replace("control_period_s = 0.01 ", "control_period_s = 0.0105 "))
     with pytest.raises(ConfigError, match=r"vehicle.control_period_s = 0.0105 .*multiple of vehicle.physics_dt_s"):
         load_sitl_config(bad)
@@ -350,7 +350,7 @@ def test_config_errors_name_the_field(tmp_path):
 
 
 def test_shipped_start_files_load():
-    for path in sorted((CONFIG / "starts").glob("*.toml")):
+    for path in sorted((SITL_DATA / "starts").glob("*.toml")):
         st = load_start(path)
         assert st.kind in ("ground", "in_air")
 
@@ -373,7 +373,7 @@ def test_disarm_in_the_air_needs_force(base_cfg):
 
 
 def test_output_latency_holds_a_command_one_period(base_cfg):
-    """config/sitl.toml: a command reaches the motors one control period after it was computed."""
+    """sitl/data/sitl.toml: a command reaches the motors one control period after it was computed."""
     cfg = with_param(hovering(quiet(base_cfg)), "COM_OF_LOSS_T=0.2")
     cfg = cfg.replace(vehicle=dataclasses.replace(cfg.vehicle, output_latency_s=base_cfg.vehicle.output_latency_s))
     assert base_cfg.vehicle.output_latency_s == pytest.approx(base_cfg.vehicle.control_period_s)

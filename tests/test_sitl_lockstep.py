@@ -11,7 +11,7 @@ import pytest
 from failsafe.mavlink import dialect
 from sitl.model.config import load_sitl_config
 
-from .conftest import CONFIG
+from .conftest import FAILSAFE_DATA, SITL_DATA
 from .sitl_proc import SITL_CONFIG, MavClient, SitlProcess, free_udp_port
 
 d = dialect
@@ -19,9 +19,9 @@ pytestmark = pytest.mark.slow
 
 
 def gusty_config(tmp_path):
-    """config/sitl.toml with wind and gusts on (and the airframe path made absolute)."""
-    text = (CONFIG / "sitl.toml").read_text()
-    text = text.replace('airframe = "airframes/paper_x.toml"', f'airframe = "{CONFIG / "airframes" / "paper_x.toml"}"')
+    """sitl/data/sitl.toml with wind and gusts on (and the airframe path made absolute)."""
+    text = (SITL_DATA / "sitl.toml").read_text()
+    text = text.replace('airframe = "airframes/paper_x.toml"', f'airframe = "{FAILSAFE_DATA / "airframes" / "paper_x.toml"}"')
     text = text.replace("wind_ned_m_s = [0.0, 0.0, 0.0]", "wind_ned_m_s = [2.0, -1.0, 0.0]")
     text = text.replace("gust_sd_m_s = 0.0 ", "gust_sd_m_s = 1.5 ")
     path = tmp_path / "sitl_gusty.toml"
@@ -37,7 +37,7 @@ def run_free(config, report, seed):
     sitl = SitlProcess(
         "--lockstep",
         "--start",
-        "config/starts/hover.toml",
+        "sitl/data/starts/hover.toml",
         "--seed",
         str(seed),
         "--duration",
@@ -124,13 +124,13 @@ class LockstepCompanion:
 
 
 def instant_motor_config(tmp_path):
-    """config/sitl.toml on paper_x with instant motors: the crude companion below flies
+    """sitl/data/sitl.toml on paper_x with instant motors: the crude companion below flies
     motors 3 and 4 open loop, which a lagging motor 2 spinning down would tip over."""
-    af = (CONFIG / "airframes" / "paper_x.toml").read_text()
+    af = (FAILSAFE_DATA / "airframes" / "paper_x.toml").read_text()
     af = af.replace("motor_time_constant_up_s = 0.030", "motor_time_constant_up_s = 0.0")
     af = af.replace("motor_time_constant_down_s = 0.050", "motor_time_constant_down_s = 0.0")
     (tmp_path / "paper_x_instant.toml").write_text(af)
-    text = (CONFIG / "sitl.toml").read_text()
+    text = (SITL_DATA / "sitl.toml").read_text()
     text = text.replace('airframe = "airframes/paper_x.toml"', f'airframe = "{tmp_path / "paper_x_instant.toml"}"')
     path = tmp_path / "sitl_instant.toml"
     path.write_text(text)
@@ -145,7 +145,7 @@ def run_with_companion(tmp_path, name, seed=3):
         "--lockstep-timeout",
         "10",  # a loaded CI machine must not turn a slow ack into a different run
         "--start",
-        "config/starts/motor1_failed.toml",
+        "sitl/data/starts/motor1_failed.toml",
         "--seed",
         str(seed),
         "--duration",
@@ -218,7 +218,7 @@ def test_silent_companion_times_out_and_is_dropped(tmp_path):
         "--lockstep-timeout",
         "0.05",
         "--start",
-        "config/starts/hover.toml",
+        "sitl/data/starts/hover.toml",
         "--duration",
         "30",
         "--report",

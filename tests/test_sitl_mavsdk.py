@@ -152,7 +152,7 @@ def controls(values):
 
 
 def quiet_config(tmp_path):
-    """config/sitl.toml without sensor or rpm noise and latencies: equal rotor speeds then give no
+    """sitl/data/sitl.toml without sensor or rpm noise and latencies: equal rotor speeds then give no
     attitude drift to speak of, and ESC_STATUS reports the commanded rpm exactly."""
     return ideal_config(tmp_path, noise=False)
 
@@ -161,7 +161,7 @@ def test_mavsdk_offboard_actuator_control_is_obeyed(tmp_path):
     onboard_port = free_udp_port()
     sitl = SitlProcess(
         "--start",
-        "config/starts/hover.toml",
+        "sitl/data/starts/hover.toml",
         onboard_remote=onboard_port,
         gcs_remote=free_udp_port(),
         config=quiet_config(tmp_path),

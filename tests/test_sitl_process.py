@@ -212,7 +212,7 @@ def test_overrides_only_from_the_companion_in_offboard_and_timeout(tmp_path):
     report = tmp_path / "report.json"
     sitl = SitlProcess(
         "--start",
-        "config/starts/hover.toml",
+        "sitl/data/starts/hover.toml",
         "--report",
         str(report),
         onboard_remote=comp.port,
@@ -286,7 +286,7 @@ def test_in_air_failed_start_is_frozen_until_the_companion_overrides():
     """Real time: the companion's HEARTBEAT alone does not release a frozen in-air start (the
     vehicle would fall while the daemon has not yet seen a sample); its first override does."""
     comp = MavClient(1, 191)
-    sitl = SitlProcess("--start", "config/starts/motor1_failed.toml", onboard_remote=comp.port, gcs_remote=1)
+    sitl = SitlProcess("--start", "sitl/data/starts/motor1_failed.toml", onboard_remote=comp.port, gcs_remote=1)
     try:
         sitl.start()
         comp.connect(sitl.onboard_port)
@@ -373,7 +373,7 @@ def test_without_esc_telemetry_no_esc_message_and_no_failure_told(tmp_path):
     path.write_text(tomli_w.dumps(cfg))
     gcs = MavClient(245, 190)
     sitl = SitlProcess(
-        "--start", "config/starts/hover.toml", "--param", "SYS_FAILURE_EN=1", onboard_remote=1, gcs_remote=gcs.port, config=path
+        "--start", "sitl/data/starts/hover.toml", "--param", "SYS_FAILURE_EN=1", onboard_remote=1, gcs_remote=gcs.port, config=path
     )
     try:
         sitl.start()
@@ -407,7 +407,7 @@ def test_real_time_catch_up_after_a_stall_keeps_the_override_stream(tmp_path):
 
     comp = MavClient(1, 191)
     sitl = SitlProcess(
-        "--start", "config/starts/hover.toml", onboard_remote=comp.port, gcs_remote=1, config=ideal_config(tmp_path)
+        "--start", "sitl/data/starts/hover.toml", onboard_remote=comp.port, gcs_remote=1, config=ideal_config(tmp_path)
     )
     u = [404.5 / 630.0] * 4 + [0.0] * 4
     try:

@@ -19,9 +19,11 @@ from failsafe.model.airframe import load_airframe
 from failsafe.model.rotation import quat_from_euler
 from sitl.model.physics import Plant, State
 
+from .conftest import FAILSAFE_DATA
+
 ROOT = Path(__file__).resolve().parents[1]
-PAPER = load_airframe(ROOT / "config" / "airframes" / "paper.toml")
-PAPER_X = load_airframe(ROOT / "config" / "airframes" / "paper_x.toml")
+PAPER = load_airframe(FAILSAFE_DATA / "airframes" / "paper.toml")
+PAPER_X = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
 
 
 def spinning_state():
@@ -126,7 +128,7 @@ def _machine():
     from failsafe.core.machine import FailsafeMachine
     from failsafe.core.settings import load_settings
 
-    s = load_settings(ROOT / "config" / "failsafe.toml")
+    s = load_settings(FAILSAFE_DATA / "failsafe.toml")
     assert s.control.predict_state and not s.link.lockstep
     af = load_airframe(s.path(s.airframe))
     return FailsafeMachine(s, af, load_gains(s.control.controller, s.path(s.control.gains)))

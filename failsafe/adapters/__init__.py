@@ -17,7 +17,7 @@ the vehicle; an adapter reports any other mode of its autopilot as a different n
 
 Adapters: :mod:`failsafe.adapters.px4_mavlink` (PX4 <= v1.13: SET_ACTUATOR_CONTROL_TARGET in
 OFFBOARD) and :mod:`failsafe.adapters.ardupilot` (ArduCopter with the Lua script
-``failsafe/ardupilot/birotor_failsafe.lua``).  A DDS adapter (PX4 >= v1.15, ``direct_actuator``)
+``failsafe/data/ardupilot/birotor_failsafe.lua``).  A DDS adapter (PX4 >= v1.15, ``direct_actuator``)
 implements the same interface with its own transport for the output stream (README, "The seam").
 """
 

@@ -1,4 +1,4 @@
-"""ArduCopter with the Lua script ``failsafe/ardupilot/birotor_failsafe.lua``.
+"""ArduCopter with the Lua script ``failsafe/data/ardupilot/birotor_failsafe.lua``.
 
 * Recognised by HEARTBEAT ``autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA``.  AUTOPILOT_VERSION is read
   for the log; whether the script is loaded is asked directly: its parameter ``BRF_ENABLE``

@@ -69,7 +69,7 @@ class Px4DdsAdapter(Adapter):
         super().__init__(settings)
         cfg = getattr(settings, "px4_dds", None)
         if cfg is None:
-            raise Px4DdsAdapterError("link.autopilot = 'px4-dds' needs a [px4_dds] table in the config (config/px4/failsafe_px4_dds.toml)")
+            raise Px4DdsAdapterError("link.autopilot = 'px4-dds' needs a [px4_dds] table in the config (failsafe/data/failsafe_px4_dds.toml)")
         self.cfg = cfg
         self.transport = None
         self.off_motors: frozenset[int] = frozenset()  # 1-based motors sent as NaN while engaged

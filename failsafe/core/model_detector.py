@@ -22,7 +22,7 @@ reported.  A slow baseline, frozen while any CUSUM is active, removes constant
 biases (mass or centre-of-gravity mismatch, drag).
 
 Time comes only from the samples' timestamps.  Thresholds are data:
-config/failsafe.toml ``[detection.model]``.
+failsafe/data/failsafe.toml ``[detection.model]``.
 """
 
 from __future__ import annotations

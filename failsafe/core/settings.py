@@ -1,4 +1,4 @@
-"""The daemon's configuration (``config/failsafe.toml``), loaded strictly.
+"""The daemon's configuration (``failsafe/data/failsafe.toml``), loaded strictly.
 
 Paths inside the file are relative to it.  Every value has a unit; the file says
 where each comes from.
@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from failsafe.control.controllers import REGISTRY
+from failsafe.model.resources import resolve
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
 
 
@@ -225,7 +226,7 @@ class FailsafeSettings:
     base_dir: str = spec(default=".")
 
     def path(self, rel: str) -> Path:
-        return (Path(self.base_dir) / rel).resolve()
+        return resolve(rel, self.base_dir)
 
 
 def load_settings(path: str | Path) -> FailsafeSettings:

@@ -93,10 +93,11 @@ def raw_resume_settings(config_path: str | Path) -> tuple[Path, float, str, int,
     import tomllib
 
     try:
-        path = Path(config_path)
-        raw = tomllib.loads(path.read_text())
+        from failsafe.model.resources import resolve
+
+        raw = tomllib.loads(resolve(config_path).read_text())
         r, ln = raw["resume"], raw["link"]
-        return ((path.parent / r["state_file"]).resolve(), float(r["max_age_s"]), str(ln["listen_host"]),
+        return (Path(r["state_file"]).resolve(), float(r["max_age_s"]), str(ln["listen_host"]),  # relative: to the working directory
                 int(ln["listen_port"]), bool(ln.get("signing_key_hex")))  # fmt: skip
     except (OSError, ValueError, KeyError, TypeError):
         return None

@@ -132,7 +132,7 @@ class FailsafeService:
         self.peer_seen_wall = -1e9
         if tlog_path is None:
             stamp = time.strftime("%Y%m%d-%H%M%S")
-            tlog_path = settings.path(settings.log.tlog_dir) / f"failsafe-{stamp}-{os.getpid()}.tlog"
+            tlog_path = Path(settings.log.tlog_dir).resolve() / f"failsafe-{stamp}-{os.getpid()}.tlog"  # relative: to the working directory
         self.tlog_path = Path(tlog_path)
         self.tlog: TlogWriter | None = None
         self.transport: asyncio.DatagramTransport | None = None
@@ -159,7 +159,7 @@ class FailsafeService:
         self._sock = sock
         self.resume_state = resume
         self.fast_path = fast_path
-        self.state_path = settings.path(settings.resume.state_file)
+        self.state_path = Path(settings.resume.state_file).resolve()  # relative: to the working directory
         self._state_written = -1e9
         self._state_phase: Phase | None = None
         if resume is not None and self.scheme == "udpin":

@@ -1,6 +1,6 @@
 """Can this airframe fly, and land as a birotor after a motor failure? (pure)
 
-Three checks, each against a limit that is data (``config/flyability.toml``, every value
+Three checks, each against a limit that is data (``failsafe/data/flyability.toml``, every value
 with its source):
 
 * the healthy quad hovers within the motors' speed limit;

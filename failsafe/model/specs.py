@@ -15,6 +15,8 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
+from failsafe.model.resources import resource_ref
+
 T = TypeVar("T")
 
 
@@ -174,8 +176,9 @@ def from_dict(cls: type[T], data: dict, source: str = "<config>", prefix: str = 
 
 
 def read_toml(path: str | Path) -> dict:
-    """Read a TOML file, turning a missing file or a syntax error into a ConfigError."""
-    path = Path(path)
+    """Read a TOML file (a path, or a shipped file as ``failsafe:PATH``), turning a missing file or a
+    syntax error into a ConfigError."""
+    path = resource_ref(path) or Path(path)
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
@@ -196,7 +199,7 @@ def load_with_base_dir(cls: type[T], path: str | Path) -> T:
     ``cls`` has a ``base_dir`` field; it is set to the file's folder and may not be
     written in the file itself.
     """
-    path = Path(path)
+    path = resource_ref(path) or Path(path)
     data = read_toml(path)
     if "base_dir" in data:
         raise ConfigError(str(path), "base_dir", data["base_dir"], "not set in the file (it is the file's folder)", "is reserved")

@@ -30,11 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from failsafe.model.resources import data_file
 from failsafe.model.rotation import tilt_deg
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import ActuationSpec, Scenario, load_scenario
 
-SCENARIO = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "hover_transient.toml"
+SCENARIO = data_file("sitl", "scenarios", "hover_transient.toml")
 TOUCH_PENALTY_M = 5.0  # m added to the cost when the vehicle reaches the ground within the horizon
 TILT_PENALTY_M_PER_DEG = 0.05  # m per degree of tilt above LATE_TILT_FREE_DEG in the horizon's last second
 LATE_TILT_FREE_DEG = 10.0

@@ -29,9 +29,9 @@ from sitl.model.physics import E_WIND, H_LIMIT, H_SCALE, X_OMEGA, X_POS, X_QUAT,
 from sitl.vehicle.autopilot import Measurement, QuadController
 
 PHYSICS_DT_S = 0.001
-LINEAR_DRAG_N_S_M = 0.25  # config/sitl.toml [wind]
-GUST_TIME_CONSTANT_S = 2.0  # config/sitl.toml [wind]
-# IMU noise, per sample: the gyro's is the paper's case B (config/sitl.toml [noise]); the
+LINEAR_DRAG_N_S_M = 0.25  # sitl/data/sitl.toml [wind]
+GUST_TIME_CONSTANT_S = 2.0  # sitl/data/sitl.toml [wind]
+# IMU noise, per sample: the gyro's is the paper's case B (sitl/data/sitl.toml [noise]); the
 # accelerometer's 0.3 m/s^2 is assumed (a MEMS part's white noise is ~0.03 m/s^2 at these
 # bandwidths; frame vibration dominates on a real multirotor).
 GYRO_SD_RAD_S = math.sqrt(2.7e-3)

@@ -54,12 +54,11 @@ import tomli_w
 
 from failsafe.core.settings import load_settings
 from failsafe.model.airframe import load_airframe
+from failsafe.model.resources import data_file
 from failsafe.model.specs import from_dict
 from sitl.model.config import load_sitl_config
 
-ROOT = Path(__file__).resolve().parents[2]
-CONFIG = ROOT / "config"
-SCENARIO_DIR = CONFIG / "scenarios"
+SCENARIO_DIR = data_file("sitl", "scenarios")
 ENGAGEMENT_S = 0.01  # detection to the first birotor override: one 10 ms override period; assumed (bench/daemon.py: < 1 ms processing)
 DETECTION_WINDOW_S = 0.5  # the model detector gets this long; undetected: the reaction delay is this window
 CONTROL_PERIOD_S = 0.01
@@ -71,8 +70,8 @@ FRAMES = {"+": "paper", "x": "paper_x"}
 @lru_cache(maxsize=1)
 def _configs():
     """(daemon settings, SITL config, the two airframes), read once per process."""
-    frames = {k: load_airframe(CONFIG / "airframes" / f"{v}.toml") for k, v in FRAMES.items()}
-    return load_settings(CONFIG / "failsafe.toml"), load_sitl_config(CONFIG / "sitl.toml"), frames
+    frames = {k: load_airframe(data_file("failsafe", "airframes", f"{v}.toml")) for k, v in FRAMES.items()}
+    return load_settings(data_file("failsafe", "failsafe.toml")), load_sitl_config(data_file("sitl", "sitl.toml")), frames
 
 
 def case_seed(seed: int, index: int) -> np.random.SeedSequence:
@@ -164,16 +163,15 @@ def detection_latency(c: dict) -> tuple[float, str]:
 
 
 def scenario_dict(c: dict, seed: int, reaction_delay_s: float, base: Path = SCENARIO_DIR) -> dict:
-    """The case as a scenario file's contents (paths relative to ``base``)."""
+    """The case as a scenario file's contents (the shipped airframe and gains, found from anywhere)."""
     noise = _configs()[1].noise
-    rel = os.path.relpath(CONFIG, base)
     meas_delay = round(c["link_delay_s"] / CONTROL_PERIOD_S) * CONTROL_PERIOD_S
     return {
         "name": f"montecarlo_{seed}_{c['index']}",
         "description": f"sitl montecarlo --seed {seed}, run {c['index']}",
-        "airframe": f"{rel}/airframes/{FRAMES[c['frame']]}.toml",
+        "airframe": f"failsafe:airframes/{FRAMES[c['frame']]}.toml",
         "controller": "reduced_attitude",
-        "controllers_dir": f"{rel}/controllers",
+        "controllers_dir": "failsafe:controllers",
         "gyroscopics": "physical",
         "failed_motor": c["failed_motor"],
         "control_period_s": CONTROL_PERIOD_S,
@@ -536,8 +534,6 @@ def write_failed(results: list[dict], out_dir: Path) -> list[str]:
         data = r["scenario"]
         if data is None:
             continue
-        rel = os.path.relpath(CONFIG, out_dir)  # the same files, relative to where this one lives
-        data = {**data, "airframe": f"{rel}/airframes/{Path(data['airframe']).name}", "controllers_dir": f"{rel}/controllers"}
         p = out_dir / f"{data['name']}.toml"
         r_ = r["row"]
         head = (f"# sitl montecarlo failed case: outcome {r_['outcome']}, detection {r_['detection_source']} "

@@ -20,7 +20,7 @@ no spaces; ``accel_body`` is the specific force (-g on z at rest, level).
 This module has a pure core (:func:`parse_servo_packet`, :class:`JsonPhysics`: no sockets,
 no clock) and the UDP I/O (:func:`serve`).  The core uses the SITL's own pieces: the
 :class:`sitl.model.physics.Plant` (physical gyroscopics, ground contact, the airframe's motor
-lag), the noise and gusts of ``config/sitl.toml`` (as :class:`sitl.vehicle.core.Vehicle` applies
+lag), the noise and gusts of ``sitl/data/sitl.toml`` (as :class:`sitl.vehicle.core.Vehicle` applies
 them, per sample) and the touchdown classification of :mod:`sitl.model.touchdown`.
 """
 
@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from failsafe.model.airframe import Airframe, load_airframe
+from failsafe.model.resources import data_file, resolve
 from failsafe.model.rotation import quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
 from sitl.model.config import SitlConfig, load_sitl_config
@@ -56,7 +57,7 @@ FRAME_RATE_MAX_HZ = 20000
 AIRBORNE_CLEARANCE_M = 0.05  # as sitl.vehicle.core
 AIRBORNE_MIN_S = 0.1
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "ardupilot" / "json_backend.toml"
+DEFAULT_CONFIG = data_file("sitl", "ardupilot", "json_backend.toml")
 
 
 # ---- configuration -----------------------------------------------------------------------
@@ -100,10 +101,10 @@ class JsonBackendConfig:
             raise ConfigError(source, prefix + "motors", servos, "four different servo outputs", "repeats a servo")
 
     def load_sitl(self) -> SitlConfig:
-        return load_sitl_config((Path(self.base_dir) / self.sitl).resolve())
+        return load_sitl_config(resolve(self.sitl, self.base_dir))
 
     def load_airframe(self) -> Airframe:
-        return load_airframe((Path(self.base_dir) / self.airframe).resolve())
+        return load_airframe(resolve(self.airframe, self.base_dir))
 
 
 def load_backend_config(path: str | Path = DEFAULT_CONFIG) -> JsonBackendConfig:
@@ -332,7 +333,7 @@ class JsonPhysics:
         self.clear_time_s = 0.0
 
     def _reply(self) -> bytes:
-        """Noisy sensor line of the current state (per-sample white noise of config/sitl.toml [noise])."""
+        """Noisy sensor line of the current state (per-sample white noise of sitl/data/sitl.toml [noise])."""
         x = self.plant.x
         sp, sv, sa, sw, sf = self.noise_sd
         r = self.noise_rng.standard_normal(15)
@@ -595,7 +596,7 @@ def cmd_ardupilot_json(args) -> int:
 def add_cli(sub) -> None:
     """Register ``sitl ardupilot-json`` on the ``sitl`` command's subparsers."""
     p = sub.add_parser("ardupilot-json", help="our physics as ArduPilot SITL's JSON backend (arducopter --model JSON:127.0.0.1)")
-    p.add_argument("--config", help="backend config TOML (default: config/ardupilot/json_backend.toml)")
+    p.add_argument("--config", help="backend config TOML (default: sitl/data/ardupilot/json_backend.toml)")
     p.add_argument("--airframe", help="airframe TOML instead of the config's")
     p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts, seed, gyroscopics) instead of the config's")
     p.add_argument("--instance", type=int, default=0, help="ArduPilot instance (-I N): listen on base_port + 10 N")

@@ -22,7 +22,7 @@ uXRCE-DDS client reads those in PX4 (= our) time, so each step would wait out it
 with a 0.5 s timeout: 0.044 s of sim time in 2 s of wall time).
 
 The core, :class:`Px4Physics`, is :class:`sitl.backends.ardupilot_json.JsonPhysics` (the Plant with physical
-gyroscopics, ground contact and motor lag, the noise, wind and gusts of ``config/sitl.toml``, the
+gyroscopics, ground contact and motor lag, the noise, wind and gusts of ``sitl/data/sitl.toml``, the
 touchdown classification) fed with PX4's normalised outputs instead of PWMs, plus the sensor
 models PX4 needs (magnetometer, barometer, GPS).  A failed motor is off in the physics: no thrust,
 no drag torque, the rotor spins down (``--fail-at``, ``--fail-motor`` or the control port).
@@ -45,6 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from failsafe.model.airframe import Airframe, load_airframe
+from failsafe.model.resources import data_file, resolve
 from failsafe.model.rotation import quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
 from sitl.backends.ardupilot_json import (
@@ -60,7 +61,7 @@ from sitl.model.config import SitlConfig, load_sitl_config
 from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL
 from sitl.vehicle.core import EARTH_RADIUS_M
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "px4" / "px4_sim.toml"
+DEFAULT_CONFIG = data_file("sitl", "px4", "px4_sim.toml")
 
 # HIL_SENSOR.fields_updated bits (SimulatorMavlink.hpp, enum SensorSource)
 FIELDS_ACCEL = 0b111
@@ -125,10 +126,10 @@ class Px4SimConfig:
     base_dir: str = spec(default=".")
 
     def load_sitl(self) -> SitlConfig:
-        return load_sitl_config((Path(self.base_dir) / self.sitl).resolve())
+        return load_sitl_config(resolve(self.sitl, self.base_dir))
 
     def load_airframe(self) -> Airframe:
-        return load_airframe((Path(self.base_dir) / self.airframe).resolve())
+        return load_airframe(resolve(self.airframe, self.base_dir))
 
 
 def load_px4_sim_config(path: str | Path = DEFAULT_CONFIG) -> Px4SimConfig:
@@ -568,7 +569,7 @@ def cmd_px4_sim(args) -> int:
 def add_cli(sub) -> None:
     """Register ``sitl px4-sim`` on the ``sitl`` command's subparsers."""
     p = sub.add_parser("px4-sim", help="our physics as PX4 SITL's simulator (simulator_mavlink, TCP 4560 + instance, lockstep)")
-    p.add_argument("--config", help="simulator config TOML (default: config/px4/px4_sim.toml)")
+    p.add_argument("--config", help="simulator config TOML (default: sitl/data/px4/px4_sim.toml)")
     p.add_argument("--airframe", help="airframe TOML instead of the config's")
     p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts, seed, gyroscopics) instead of the config's")
     p.add_argument("--instance", type=int, default=0, help="PX4 instance (px4 -i N): listen on TCP base_port + N")

@@ -10,7 +10,7 @@ and ``arducopter --model JSON:127.0.0.1`` in a scratch working directory (``eepr
 
 A ``udpclient`` socket is connected to its peer, so it takes datagrams from that loopback
 address only.  The parameters are ArduPilot's ``copter.parm`` (beside the binary), then
-``config/ardupilot/birotor_quad.parm``, then the run's extra parameters.
+``sitl/data/ardupilot/birotor_quad.parm``, then the run's extra parameters.
 
 ``sitl ardupilot-fly`` is the healthy demo: EKF/GPS, arm, GUIDED takeoff to 5 m, LOITER hold,
 a GUIDED 10 m move, and the figures from the physics' true state.
@@ -33,9 +33,11 @@ import threading
 import time
 from pathlib import Path
 
+from failsafe.model.resources import data_file
+
 ROOT = Path(__file__).resolve().parents[2]
-PARM = ROOT / "config" / "ardupilot" / "birotor_quad.parm"
-SCRIPT = ROOT / "failsafe" / "ardupilot" / "birotor_failsafe.lua"
+PARM = data_file("sitl", "ardupilot", "birotor_quad.parm")
+SCRIPT = data_file("failsafe", "ardupilot", "birotor_failsafe.lua")
 BUILD_HINT = (
     "ArduCopter SITL binary not found: set $ARDUPILOT_SITL to an `arducopter` SITL build or put it at "
     "<repo>/../shared/ardupilot/bin/arducopter (build: ArduPilot commit 90700977, `./waf configure --board sitl "
@@ -531,7 +533,7 @@ def fly_healthy(
 
 # ---- the failsafe daemon against the real ArduCopter ---------------------------------------
 
-DAEMON_CONFIG = ROOT / "config" / "failsafe_ardupilot.toml"
+DAEMON_CONFIG = data_file("failsafe", "failsafe_ardupilot.toml")
 
 
 class Daemon:
@@ -881,7 +883,7 @@ def add_cli(sub) -> None:
     p.add_argument("--instance", type=int, help="ArduPilot -I N (default: the first with a free JSON port)")
     p.add_argument("--work-dir", help="ArduPilot's working directory (default: a new temporary folder)")
     p.add_argument("--airframe", help="airframe TOML for the physics instead of json_backend.toml's")
-    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of config/sitl.toml")
+    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of sitl/data/sitl.toml")
     p.add_argument("--report", help="write the figures (JSON) here")
     p.set_defaults(func=cmd_ardupilot_fly)
     p = sub.add_parser("ardupilot-failsafe", help="real ArduCopter SITL + our daemon (ArduPilot adapter): 5 m hover, a motor fails, the daemon lands it")
@@ -891,6 +893,6 @@ def add_cli(sub) -> None:
     p.add_argument("--via", choices=("backend", "param"), default="backend",
                    help="backend: the physics stops the rotor at a known sim time; param: ArduPilot's SIM_ENGINE_MUL/SIM_ENGINE_FAIL")
     p.add_argument("--work-dir", help="ArduPilot's working directory, with the daemon logs and tlogs (default: a temporary folder)")
-    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of config/sitl.toml")
+    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of sitl/data/sitl.toml")
     p.add_argument("--report", help="write every run and the spread (JSON) here")
     p.set_defaults(func=cmd_ardupilot_failsafe)

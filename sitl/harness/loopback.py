@@ -32,12 +32,12 @@ import numpy as np
 import tomli_w
 
 from failsafe.model.record import FlightRecord
+from failsafe.model.resources import data_file
 from failsafe.tools.logs import IDX, ctrl_rows
 from sitl.harness.metrics import tracking_metrics
 from sitl.harness.offline import plant_airframe
 from sitl.harness.scenario import Scenario
 
-CONFIG = Path(__file__).resolve().parents[2] / "config"
 BIN = Path(sys.executable).parent
 TRUTH_FIELDS = 18  # t_s, pos(3), vel(3), quat(4), omega(3), motor(4)
 MAV_CMD_NAV_TAKEOFF = 22
@@ -186,7 +186,7 @@ def sitl_config(sc: Scenario, ports: Ports, out: Path, *, holds: bool = False) -
     at 0 until the takeoff and at ``inject_at_s`` until the injection (reproducible runs)."""
     lb = sc.loopback
     check_honoured(sc)
-    cfg = tomllib.loads((CONFIG / "sitl.toml").read_text())
+    cfg = tomllib.loads(data_file("sitl", "sitl.toml").read_text())
     _set(cfg, "seed", sc.seed)
     _set(cfg, "vehicle.airframe", str(plant_airframe_file(sc, out)))
     _set(cfg, "vehicle.gyroscopics", sc.gyroscopics)
@@ -228,7 +228,7 @@ def sitl_config(sc: Scenario, ports: Ports, out: Path, *, holds: bool = False) -
 
 def failsafe_config(sc: Scenario, ports: Ports, out: Path, lockstep: bool) -> Path:
     lb = sc.loopback
-    cfg = tomllib.loads((CONFIG / "failsafe.toml").read_text())
+    cfg = tomllib.loads(data_file("failsafe", "failsafe.toml").read_text())
     _set(cfg, "airframe", str(model_airframe_file(sc, out)))
     _set(cfg, "link.listen_port", ports.daemon)
     _set(cfg, "link.lockstep", lockstep)
@@ -433,7 +433,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
     ports = Ports.fresh(relay=lb.link is not None)
     sitl_cfg = sitl_config(sc, ports, out, holds=lockstep)
     fs_cfg = failsafe_config(sc, ports, out, lockstep)
-    for old in ("sitl.json", "truth.npy", "failsafe.daemon.tlog", "failsafe.jsonl", "relay.json"):
+    for old in ("sitl.json", "truth.npy", "failsafe.tlog", "failsafe.jsonl", "relay.json"):
         (out / old).unlink(missing_ok=True)
     procs = Processes()
     with ExitStack() as stack:
@@ -443,7 +443,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
         sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(sitl_cfg), *clock, "--report", str(out / "sitl.json"),
                                     "--truth-log", str(out / "truth.npy")], out / "sitl.log")  # fmt: skip
         fs = procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(fs_cfg), "--log-format", "json",
-                                      "--tlog", str(out / "failsafe.daemon.tlog"), "--name", sc.name], out / "failsafe.jsonl")  # fmt: skip
+                                      "--tlog", str(out / "failsafe.tlog"), "--name", sc.name], out / "failsafe.jsonl")  # fmt: skip
         tail = EventTail(out / "failsafe.jsonl")
         progress(
             f"{sc.name}: loopback ({'lockstep' if lockstep else 'real time'}), {sc.controller}, {sc.gyroscopics} gyroscopics; logs in {out}"
@@ -535,7 +535,7 @@ def build_loopback_report(
         raise LoopbackError(f"the SITL wrote no report ({rep_path})")
     srep = json.loads(rep_path.read_text())
     truth = np.load(out / "truth.npy")
-    rows = np.array(ctrl_rows(out / "failsafe.daemon.tlog"))
+    rows = np.array(ctrl_rows(out / "failsafe.tlog"))
     detected, first, planned = tail.first("detected"), tail.first("first_override"), tail.first("planned")
     end = tail.first("done") or tail.first("aborted")
     failures = [f for f in srep.get("failures", []) if f.get("kind") != "ok"]

@@ -22,6 +22,7 @@ from failsafe.control.controllers import VehicleState, make_controller
 from failsafe.control.planner import PEAK_VELOCITY_FACTOR, Line, Plan
 from failsafe.model.airframe import Airframe
 from failsafe.model.record import FlightRecord
+from failsafe.model.resources import data_file
 from failsafe.model.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
 from sitl.harness.metrics import tracking_metrics
 from sitl.harness.scenario import Scenario
@@ -46,7 +47,7 @@ from sitl.model.touchdown import (  # noqa: F401 - re-exported for existing call
 )
 from sitl.vehicle.autopilot import Autopilot, Measurement
 
-SITL_CONFIG = Path(__file__).resolve().parents[2] / "config" / "sitl.toml"
+SITL_CONFIG = data_file("sitl", "sitl.toml")
 DIVERGED_TILT_DEG = 179.0
 DIVERGED_POSITION_ERROR_M = 10.0
 TIMEOUT_MARGIN_S = 10.0
@@ -69,7 +70,7 @@ def plant_airframe(model: Airframe, sc: Scenario) -> Airframe:
 
 
 def _sitl_config(path: Path):
-    """config/sitl.toml, read again only when the file changes (a campaign flies thousands of runs)."""
+    """sitl/data/sitl.toml, read again only when the file changes (a campaign flies thousands of runs)."""
     return _sitl_config_at(str(path), path.stat().st_mtime_ns)
 
 

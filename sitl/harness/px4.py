@@ -33,9 +33,11 @@ import threading
 import time
 from pathlib import Path
 
+from failsafe.model.resources import data_file
+
 ROOT = Path(__file__).resolve().parents[2]
 
-# Our airframe (config/airframes/paper_x.toml) for PX4's control allocation and thrust model:
+# Our airframe (failsafe/data/airframes/paper_x.toml) for PX4's control allocation and thrust model:
 # arm 0.21 m at 45 deg -> 0.1485 m in x and y; KM = drag/thrust coefficient = 8e-7 / 1.8e-5 = 0.0444 m,
 # positive = CCW (PX4's CA_ROTORn_KM sign).  THR_MDL_FAC 1: the simulator maps outputs linearly onto rotor
 # speed, so thrust ~ u^2.  MPC_THR_HOVER: hover thrust 1.2 kg x 9.81 / 4 = 2.94 N = (404 / 630 rad/s)^2 = 0.41
@@ -311,7 +313,7 @@ def add_cli(sub) -> None:
 
 # ---- the failsafe daemon (px4-dds adapter) on this PX4 --------------------------------------
 
-DDS_DAEMON_CONFIG = ROOT / "config" / "px4" / "failsafe_px4_dds.toml"
+DDS_DAEMON_CONFIG = data_file("failsafe", "failsafe_px4_dds.toml")
 
 
 def add_companion_link(px4: Px4Sitl, daemon_port: int, *, rate_bytes_s: int = 400_000) -> int:

@@ -16,13 +16,14 @@ from failsafe.control.planner import Arc, Hold, Line, Plan, Septic
 from failsafe.core.landing import plan_landing
 from failsafe.core.settings import load_settings
 from failsafe.model.airframe import Airframe, load_airframe
+from failsafe.model.resources import data_file, resolve
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
 from sitl.harness.relay import Impairment
 from sitl.model.physics import GYROSCOPICS
 
 NO_IMPAIRMENT = Impairment()
 
-DAEMON_CONFIG = Path(__file__).resolve().parents[2] / "config" / "failsafe.toml"
+DAEMON_CONFIG = data_file("failsafe", "failsafe.toml")
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class StartSpec:
     reaction_delay_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.0)
     # who flies during the reaction delay: the vehicle's own healthy-quad autopilot (holding
     # position, unaware of the dead motor, as the loopback SITL's does; gains from
-    # config/sitl.toml [autopilot]) or nobody ("hold": three motors keep the quad hover command)
+    # sitl/data/sitl.toml [autopilot]) or nobody ("hold": three motors keep the quad hover command)
     reaction: str = spec(choices=("autopilot", "hold"), default="autopilot")
     # how the motor fails (with reaction_delay_s > 0): "propeller_loss" takes its thrust at
     # once (the rotor starts stopped, as before); "motor_off" lets it coast down from the
@@ -158,8 +159,8 @@ class LoopbackSpec:
     ``failed_motor``: in lockstep at sim time ``inject_at_s`` (the SITL holds its clock
     at 0 until the takeoff command and at ``inject_at_s`` until the injection, so the
     run is reproducible), in real time after ``settle_s`` of settled hover.
-    ``failsafe`` and ``sitl`` hold dotted overrides of config/failsafe.toml and
-    config/sitl.toml (checked when those load).
+    ``failsafe`` and ``sitl`` hold dotted overrides of failsafe/data/failsafe.toml and
+    sitl/data/sitl.toml (checked when those load).
     ``link`` puts the impairment relay on the onboard link (:class:`LinkSpec`).
     """
 
@@ -190,7 +191,7 @@ class Scenario:
     touchdown: TouchdownSpec = spec()
     plan: tuple[SegmentSpec, ...] = spec(default=())
     # "file": the [[plan]] segments; "daemon": what the daemon plans from the start state
-    # (config/failsafe.toml [planning], with the ground at touchdown.ground_down_m)
+    # (failsafe/data/failsafe.toml [planning], with the ground at touchdown.ground_down_m)
     plan_source: str = spec(choices=("file", "daemon"), default="file")
     noise: NoiseSpec = spec(default=NoiseSpec())
     mismatch: MismatchSpec = spec(default=MismatchSpec())
@@ -245,7 +246,7 @@ class Scenario:
             )
 
     def path(self, rel: str) -> Path:
-        return (Path(self.base_dir) / rel).resolve()
+        return resolve(rel, self.base_dir)
 
     def load_airframe(self) -> Airframe:
         """The airframe the controller is designed on, with [actuation]'s motor lag if given."""

@@ -1,4 +1,4 @@
-"""The SITL vehicle's configuration (``config/sitl.toml``) and scenario start files.
+"""The SITL vehicle's configuration (``sitl/data/sitl.toml``) and scenario start files.
 
 Loaded strictly with :mod:`failsafe.model.specs`: unknown keys, missing keys, wrong types
 and out-of-range values are errors that name the file, the field, the value and the
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from failsafe.model.airframe import Airframe, load_airframe
+from failsafe.model.resources import resolve
 from failsafe.model.specs import ConfigError, from_dict, load_with_base_dir, read_toml, spec
 from sitl.model.physics import GYROSCOPICS
 
@@ -291,7 +292,7 @@ class SitlConfig:
             )
 
     def airframe_path(self) -> Path:
-        return (Path(self.base_dir) / self.vehicle.airframe).resolve()
+        return resolve(self.vehicle.airframe, self.base_dir)
 
     def load_airframe(self) -> Airframe:
         return load_airframe(self.airframe_path())
