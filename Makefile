@@ -1,27 +1,38 @@
 # Two commands set everything up on a fresh machine:
 #   make demo   - run the main job (see README)
-#   make test   - run the whole test suite
+#   make test   - run the whole test suite (CI: .ci/run)
+# and one for the edit loop:
+#   make check  - ruff, the format check, the layering contracts and the fast tests (under a minute)
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# development installs every extra (pyproject.toml); a companion computer needs none of them
+DEV_EXTRAS := sitl,px4-dds,inject,plots,analysis,dask,test
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test check lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,dask,analysis]'
+	$(BIN)/pip install --quiet -e '.[$(DEV_EXTRAS)]'
 	# an editable install writes no bytecode: without it every daemon restart compiles the
-	# 1.8 MB MAVLink dialect again (README, "On a companion computer")
+	# 1.8 MB MAVLink dialect again (docs/operator.md, "On a companion computer")
 	$(BIN)/python -m compileall -q failsafe sitl
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/sitl scenario sitl/data/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo
+	$(BIN)/sitl scenario sitl:scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo
 
-test: $(STAMP)
+lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
+
+check: lint
+	$(BIN)/python -m pytest -m "not slow" -q
+
+test: lint
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
@@ -34,11 +45,11 @@ bench: $(STAMP)
 	$(BIN)/python bench/montecarlo.py
 
 .PHONY: demo-ardupilot
-demo-ardupilot: $(STAMP)  # the real ArduCopter SITL (../shared/ardupilot) flies our physics, healthy (README, "ArduPilot")
+demo-ardupilot: $(STAMP)  # the real ArduCopter SITL (../shared/ardupilot) flies our physics, healthy (docs/autopilots.md)
 	$(BIN)/sitl ardupilot-fly --speedup 4 --work-dir out/ardupilot/run --report out/ardupilot/healthy.json
 
 .PHONY: demo-ardupilot-failsafe
-demo-ardupilot-failsafe: $(STAMP)  # real ArduCopter SITL + our daemon: each motor fails at 5 m, the daemon lands it (README, "ArduPilot")
+demo-ardupilot-failsafe: $(STAMP)  # real ArduCopter SITL + our daemon: each motor fails at 5 m, the daemon lands it (docs/autopilots.md)
 	$(BIN)/sitl ardupilot-failsafe --work-dir out/ardupilot/failsafe --report out/ardupilot/failsafe.json
 
 clean:

@@ -10,6 +10,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
+from failsafe.model.extras import MissingExtra
 from failsafe.model.resources import data_file, resolve
 from failsafe.model.specs import ConfigError
 
@@ -87,7 +88,7 @@ def write_report(report: dict, path: str | Path) -> None:
 
 
 def cmd_scenario(args) -> int:
-    from failsafe.model.record import flight_title, plot_fig3
+    from failsafe.tools.plots import flight_title, plot_fig3
     from sitl.harness.offline import run_offline
     from sitl.harness.scenario import load_scenario
 
@@ -395,10 +396,12 @@ def cmd_relay(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from failsafe import __version__
     from failsafe.control.controllers import REGISTRY
     from sitl.model.physics import GYROSCOPICS
 
     ap = argparse.ArgumentParser(prog="sitl", description="Birotor failsafe SITL: vehicle simulation and scenario runs.")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     sp = sub.add_parser("scenario", help="run a scenario file and write a report and plots")
     sp.add_argument("file", help="scenario TOML, e.g. sitl:scenarios/case_a.toml (a shipped one) or a path")
@@ -498,7 +501,25 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+# what the simulator needs beyond the daemon's base install (module: what brings it)
+SITL_MODULES = ("numba", "tomli_w", "tqdm", "mavsdk", "matplotlib")
+
+
+def missing_sitl_extra() -> MissingExtra | None:
+    """The first module of the ``sitl`` extra that is not installed, as the error to print."""
+    from importlib.util import find_spec
+
+    for module in SITL_MODULES:
+        if find_spec(module) is None:
+            return MissingExtra(module, "sitl", "the sitl command")
+    return None
+
+
 def main(argv=None) -> int:
+    missing = missing_sitl_extra()
+    if missing is not None:
+        print(f"error: {missing}", file=sys.stderr)
+        return 1
     try:
         with sigint_held():  # build_parser imports the controllers and the physics (numba)
             args = build_parser().parse_args(argv)

@@ -91,7 +91,8 @@ def test_paper_cases_fly_the_ideal_vehicle_and_the_product_case_a_realistic_one(
 
 
 def test_plot_axes_ignore_numerical_noise_and_the_title_says_what_flew(tmp_path):
-    from failsafe.model.record import MIN_SPAN, FlightRecord, flight_title, plot_fig3, sensible_ylim
+    from failsafe.model.record import FlightRecord
+    from failsafe.tools.plots import MIN_SPAN, flight_title, plot_fig3, sensible_ylim
 
     lo, hi = sensible_ylim(np.full(100, 3.0) + 1e-13 * np.arange(100), MIN_SPAN["[deg]"])
     assert hi - lo == pytest.approx(1.05) and lo < 3.0 < hi  # not a 1e-13 deg axis
@@ -133,7 +134,8 @@ def test_actuation_motor_lag_is_flown_and_told_to_the_daemon(tmp_path):
 
 def test_the_uncontrolled_angle_is_unwrapped_in_the_plot():
     """A tumble through 180 deg draws as one curve (issue 12: angles are unwrapped)."""
-    from failsafe.model.record import FlightRecord, fig3_panels
+    from failsafe.model.record import FlightRecord
+    from failsafe.tools.plots import fig3_panels
 
     rec = FlightRecord(running_motors=(1, 3), controller="reduced_attitude")
     angles = np.radians(np.linspace(150.0, 210.0, 61))

@@ -15,9 +15,10 @@ from pathlib import Path
 
 import pytest
 
-from failsafe.daemon.eventlog import gcs_text, statustext_chunks
+from failsafe.adapters.px4_mavlink import overrides_refused
+from failsafe.daemon.eventlog import gcs_text
 from failsafe.mavlink import dialect as d
-from failsafe.mavlink.codec import overrides_refused
+from failsafe.mavlink.codec import statustext_chunks
 from tests.sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
 from tests.test_daemon_input import DaemonProcess, Vehicle
 
@@ -109,8 +110,8 @@ def test_gcs_hears_the_failsafe_sequence_for_an_injected_failure(flight):
 
 @pytest.mark.slow
 def test_failsafe_plot_title_names_flight_controller_airframe_and_outcome(flight, tmp_path):
-    from failsafe.model.record import plot_fig3
     from failsafe.tools.logs import record_from_tlog
+    from failsafe.tools.plots import plot_fig3
 
     record, title = record_from_tlog(flight["tlog"])
     assert title.startswith("hover10_motor2: reduced_attitude on paper_x, landed ("), title

@@ -9,10 +9,11 @@ import pytest
 
 from failsafe.model.rotation import quat_to_rotmat, tilt_deg
 from failsafe.model.specs import ConfigError
+from failsafe.model.units import RAD_S_TO_RPM
 from sitl.model.config import EstimatorConfig, StartConfig, load_sitl_config, load_start, with_param
 from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, State, derivative
 from sitl.vehicle.autopilot import Allocator
-from sitl.vehicle.core import RAD_S_TO_RPM, Vehicle
+from sitl.vehicle.core import Vehicle
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
 

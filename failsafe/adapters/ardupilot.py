@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 
-from failsafe.adapters import Adapter
+from failsafe.adapters.base import Adapter
 from failsafe.core.machine import COMPANION_MODE
 from failsafe.core.telemetry import ActuatorOutputs, EscStatus
 from failsafe.mavlink import dialect as d

@@ -40,12 +40,13 @@ import math
 from collections import Counter
 from dataclasses import replace
 
-from failsafe.adapters import Adapter
+from failsafe.adapters.base import Adapter
 from failsafe.adapters.px4_mavlink import decode_px4
 from failsafe.core import gyro_attitude
 from failsafe.core.telemetry import Attitude
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink.codec import Imu, SampleClose
+from failsafe.model.extras import require
 
 PX4_MAIN_MODE_OFFBOARD = 6
 PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3  # px4_custom_mode.h
@@ -82,6 +83,7 @@ class Px4DdsAdapter(Adapter):
         """Open the DDS participant and start OffboardControlMode{direct_actuator} at once."""
         if self.transport is not None:
             return
+        require("cyclonedds", "px4-dds", "link.autopilot = 'px4-dds'")
         from failsafe.adapters.dds_transport import Px4DdsTransport
 
         c, ln = self.cfg, self.s.link

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 
-from failsafe.adapters import Adapter
+from failsafe.adapters.base import Adapter
 from failsafe.core.telemetry import ActuatorOutputs, EscInfo, EscStatus
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import px4_mode_from_custom

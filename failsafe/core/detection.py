@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from failsafe.core.settings import DetectionSettings
 from failsafe.core.telemetry import ActuatorOutputs, EscInfo, EscStatus
-from failsafe.model.record import RAD_S_TO_RPM
+from failsafe.model.units import RAD_S_TO_RPM
 
 STATUSTEXT_RE = re.compile(r"\b(?:motor|esc)\s*#?\s*(\d)\b.*?\b(fail\w*|off|offline|lost|dead)\b", re.IGNORECASE)
 STATUSTEXT_CLEARED_RE = re.compile(r"\b(clear\w*|ok|restored|recovered|denied)\b", re.IGNORECASE)

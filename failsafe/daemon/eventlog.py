@@ -53,6 +53,8 @@ def gcs_text(event: str, fields: dict) -> tuple[int, str] | None:
     a companion's STATUSTEXT.  Texts longer than 50 characters go out as MAVLink 2 chunks.
     """
     f = fields
+    if event == "vehicle_found":  # the daemon's first text: which build guards the vehicle
+        return SEVERITY_INFO, f"Failsafe {f['version']} monitoring ({f['controller']})"
     if event == "detected":
         how = KIND_TEXT.get(f.get("kind"), f.get("kind"))
         return SEVERITY_CRITICAL, f"Failsafe: motor {f['motor']} {how} ({SOURCE_TEXT.get(f.get('source'), f.get('source'))})"
@@ -84,15 +86,3 @@ def gcs_text(event: str, fields: dict) -> tuple[int, str] | None:
     if event == "overrides_unsupported":
         return SEVERITY_ERROR, f"Failsafe inoperative: {f['autopilot']} takes no actuator overrides"
     return None
-
-
-def statustext_chunks(text: str, chunk_id: int) -> list[tuple[int, int, bytes]]:
-    """(id, chunk_seq, bytes) of a STATUSTEXT: one frame with id 0 when it fits in 50 bytes,
-    else MAVLink 2 chunks of 50 bytes with ``chunk_id``, the last one shorter than 50."""
-    raw = text.encode("ascii", errors="replace")
-    if len(raw) <= 50:
-        return [(0, 0, raw)]
-    pieces = [raw[i : i + 50] for i in range(0, len(raw), 50)]
-    if len(pieces[-1]) == 50:
-        pieces.append(b"")
-    return [(chunk_id, seq, p) for seq, p in enumerate(pieces)]

@@ -21,6 +21,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from failsafe import __version__
 from failsafe.adapters import make_adapter, name_for_heartbeat
 from failsafe.adapters.px4_mavlink import overrides_refused
 from failsafe.control.controllers import load_gains
@@ -195,7 +196,7 @@ class FailsafeService:
         self.tlog = TlogWriter(self.tlog_path)
         self._write_header()
         where = f"{self.scheme}://{self.host}:{self.port}"
-        self.log("started", connect=where, autopilot=self.s.link.autopilot, controller=self.s.control.controller, airframe=self.airframe.name, signing=bool(self.s.link.signing_key),
+        self.log("started", version=__version__, connect=where, autopilot=self.s.link.autopilot, controller=self.s.control.controller, airframe=self.airframe.name, signing=bool(self.s.link.signing_key),
                  rate_hz=self.s.control.rate_hz, lockstep=self.s.link.lockstep, tlog=str(self.tlog_path), phase=self.machine.phase.value)  # fmt: skip
         self._send(self.codec.heartbeat(dialect.MAV_STATE_ACTIVE))
         if self.resume_state is not None:
@@ -293,6 +294,7 @@ class FailsafeService:
                 if first:
                     self.log("vehicle_found", address=f"{addr[0]}:{addr[1]}")
                     self._send(self.codec.heartbeat(dialect.MAV_STATE_ACTIVE))
+                    self._tell_gcs("vehicle_found", {"version": __version__, "controller": self.s.control.controller})
                     self._request_streams()
             if addr == self.peer:
                 self.peer_seen_wall = now
@@ -650,7 +652,7 @@ class FailsafeService:
 
     def _write_header(self) -> None:
         """The flight log's header (log-only STATUSTEXTs): what `failsafe plot` puts in its title."""
-        for key, value in (("airframe", self.airframe.name), ("controller", self.s.control.controller),
+        for key, value in (("version", __version__), ("airframe", self.airframe.name), ("controller", self.s.control.controller),
                            ("name", self.flight_name or "")):  # fmt: skip
             if value:
                 self.tlog.write(self.codec.log_statustext(f"{HEADER_PREFIX}{key}={value}"), int(time.time() * 1e6))

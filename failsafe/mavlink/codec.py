@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from failsafe.core.telemetry import Attitude, Position
-from failsafe.daemon.eventlog import statustext_chunks
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder
 
@@ -48,13 +47,6 @@ class SampleClose:
 @dataclass(frozen=True)
 class AutopilotVersion:
     flight_sw_version: int  # PX4: major << 24 | minor << 16 | patch << 8 | FIRMWARE_VERSION_TYPE
-
-
-def overrides_refused(autopilot: int, flight_sw_version: int) -> str | None:
-    """PX4's judgement (kept here for its callers): :func:`failsafe.adapters.px4_mavlink.overrides_refused`."""
-    from failsafe.adapters.px4_mavlink import overrides_refused as refused
-
-    return refused(autopilot, flight_sw_version)
 
 
 @dataclass(frozen=True)
@@ -118,11 +110,16 @@ def decode_common(msg):
     return None
 
 
-def decode(msg):
-    """The core object for a message from a PX4 vehicle (today's path), or None."""
-    from failsafe.adapters.px4_mavlink import decode_px4
-
-    return decode_px4(msg)
+def statustext_chunks(text: str, chunk_id: int) -> list[tuple[int, int, bytes]]:
+    """(id, chunk_seq, bytes) of a STATUSTEXT: one frame with id 0 when it fits in 50 bytes,
+    else MAVLink 2 chunks of 50 bytes with ``chunk_id``, the last one shorter than 50."""
+    raw = text.encode("ascii", errors="replace")
+    if len(raw) <= 50:
+        return [(0, 0, raw)]
+    pieces = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+    if len(pieces[-1]) == 50:
+        pieces.append(b"")
+    return [(chunk_id, seq, p) for seq, p in enumerate(pieces)]
 
 
 SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 10 us from it

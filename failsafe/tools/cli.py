@@ -6,9 +6,9 @@ import argparse
 import math
 import sys
 
+from failsafe.model.extras import MissingExtra
 from failsafe.model.specs import ConfigError
-
-RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)  # as failsafe.model.record (not imported here: Ctrl-C during numpy's import must be caught)
+from failsafe.model.units import RAD_S_TO_RPM
 
 
 def cmd_airframe(args) -> int:
@@ -223,8 +223,8 @@ def cmd_inject(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from failsafe.model.record import plot_fig3
     from failsafe.tools.logs import record_from_tlog
+    from failsafe.tools.plots import plot_fig3
 
     record, summary = record_from_tlog(args.log)
     for p in plot_fig3(record, args.out, title=summary):
@@ -250,7 +250,10 @@ def cmd_mavtool(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from failsafe import __version__
+
     ap = argparse.ArgumentParser(prog="failsafe", description="Birotor emergency-landing failsafe for quadrotors.")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     sp = sub.add_parser("airframe", help="validate an airframe file and print its derived numbers")
     sp.add_argument("file", help="airframe TOML, e.g. failsafe:airframes/paper.toml (a shipped one) or a path")
@@ -308,6 +311,9 @@ def main(argv=None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except MissingExtra as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except OSError as exc:
         # failsafe.mavlink.PortInUseError, matched by name: importing the dialect here would
         # delay every start (and a restarted daemon's takeover) by its import time

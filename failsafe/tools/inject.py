@@ -10,6 +10,8 @@ import asyncio
 import math
 import time
 
+from failsafe.model.extras import require
+
 MAX_MOTOR = 8
 KINDS = ("off", "ok")
 
@@ -39,6 +41,7 @@ def check_args(motor: int, kind: str, connect: str, timeout_s: float = 10.0) -> 
 async def inject(motor: int, kind: str, connect: str, timeout_s: float = 10.0) -> str:
     """Inject (kind ``off``) or clear (``ok``) a motor failure; returns the result text."""
     check_args(motor, kind, connect, timeout_s)
+    require("mavsdk", "inject", "failsafe inject")
     from mavsdk import LogLevel, log_subscribe
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
     from mavsdk.asyncio.plugins.failure import FailureAsync, FailureError, FailureType, FailureUnit

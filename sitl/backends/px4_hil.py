@@ -57,9 +57,9 @@ from sitl.backends.ardupilot_json import (
     _host_port,
     parse_fail_at,
 )
+from sitl.model import geodesy
 from sitl.model.config import SitlConfig, load_sitl_config
 from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL
-from sitl.vehicle.core import EARTH_RADIUS_M
 
 DEFAULT_CONFIG = data_file("sitl", "px4", "px4_sim.toml")
 
@@ -210,9 +210,7 @@ class Px4Physics(JsonPhysics):
 
     def geodetic(self, pos_ned_m) -> tuple[float, float, float]:
         vc = self.sitl.vehicle
-        lat = vc.origin_lat_deg + math.degrees(pos_ned_m[0] / EARTH_RADIUS_M)
-        lon = vc.origin_lon_deg + math.degrees(pos_ned_m[1] / (EARTH_RADIUS_M * math.cos(math.radians(vc.origin_lat_deg))))
-        return lat, lon, vc.origin_alt_amsl_m - pos_ned_m[2]
+        return geodesy.geodetic(vc.origin_lat_deg, vc.origin_lon_deg, vc.origin_alt_amsl_m, pos_ned_m)
 
     def messages(self) -> list:
         """The MAVLink messages due after the current step (HIL_SENSOR always; baro, GPS, state at their rates)."""

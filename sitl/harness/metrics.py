@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from failsafe.model.record import RAD_S_TO_RPM, FlightRecord
+from failsafe.model.record import FlightRecord
+from failsafe.model.units import RAD_S_TO_RPM
 
 NAN = float("nan")
 STEADY_WINDOW_S = 5.0  # s, the steady yaw rate is the mean over the plan's last 5 s

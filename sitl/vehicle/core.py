@@ -30,8 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from failsafe.model.record import RAD_S_TO_RPM
 from failsafe.model.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from failsafe.model.units import RAD_S_TO_RPM
+from sitl.model import geodesy
 from sitl.model.config import SitlConfig
 from sitl.model.physics import (
     E_WIND,
@@ -49,7 +50,6 @@ from sitl.model.physics import (
 from sitl.model.touchdown import LANDED_MAX_TILT_DEG, LANDED_MAX_VERTICAL_SPEED_M_S, classify_touchdown, lowest_point_down_m
 from sitl.vehicle.autopilot import ACCEPTED, DENIED, UNSUPPORTED, Autopilot, Measurement, Result
 
-EARTH_RADIUS_M = 6378137.0
 # Earth magnetic field in NED (gauss), roughly Zurich's; only for HIGHRES_IMU's magnetometer
 MAG_NED_GAUSS = (0.216, 0.008, 0.424)
 ESC_FAILURE_GENERIC = 64  # ESC_FAILURE_FLAGS (upstream common.xml)
@@ -284,16 +284,12 @@ class Vehicle:
     def geodetic(self, pos_ned_m) -> tuple[float, float, float]:
         """(lat deg, lon deg, alt m AMSL) of a local NED point (flat earth about the origin)."""
         vc = self.cfg.vehicle
-        lat = vc.origin_lat_deg + math.degrees(pos_ned_m[0] / EARTH_RADIUS_M)
-        lon = vc.origin_lon_deg + math.degrees(pos_ned_m[1] / (EARTH_RADIUS_M * math.cos(math.radians(vc.origin_lat_deg))))
-        return lat, lon, vc.origin_alt_amsl_m - pos_ned_m[2]
+        return geodesy.geodetic(vc.origin_lat_deg, vc.origin_lon_deg, vc.origin_alt_amsl_m, pos_ned_m)
 
     def local(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> tuple[float, float, float]:
         """Local NED of a geodetic point (the inverse of :meth:`geodetic`)."""
         vc = self.cfg.vehicle
-        n = math.radians(lat_deg - vc.origin_lat_deg) * EARTH_RADIUS_M
-        e = math.radians(lon_deg - vc.origin_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(vc.origin_lat_deg))
-        return n, e, vc.origin_alt_amsl_m - alt_amsl_m
+        return geodesy.local(vc.origin_lat_deg, vc.origin_lon_deg, vc.origin_alt_amsl_m, lat_deg, lon_deg, alt_amsl_m)
 
     def reposition(self, lat_deg: float, lon_deg: float, alt_m: float, relative_alt: bool) -> Result:
         """MAV_CMD_DO_REPOSITION: fly to a point and hold there (NaN keeps that coordinate)."""
