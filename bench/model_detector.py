@@ -72,15 +72,32 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         rows = []
         for c in cases(a.cases, 10):
-            r = failure_case(frames[c["frame"]], fast, settings, Flight(imu_hz=hz, **c["flight"]), c["seed"], c["motor"],
-                             c["failure"], vel_ned_m_s=c["vel_ned_m_s"])
-            rows.append({**{k: c[k] for k in ("case", "frame", "motor", "failure")}, **{k: r.get(k) for k in ("detected", "right", "latency_s", "false_alarms")}})
+            r = failure_case(
+                frames[c["frame"]],
+                fast,
+                settings,
+                Flight(imu_hz=hz, **c["flight"]),
+                c["seed"],
+                c["motor"],
+                c["failure"],
+                vel_ned_m_s=c["vel_ned_m_s"],
+            )
+            rows.append(
+                {
+                    **{k: c[k] for k in ("case", "frame", "motor", "failure")},
+                    **{k: r.get(k) for k in ("detected", "right", "latency_s", "false_alarms")},
+                }
+            )
         lat = np.array([r["latency_s"] for r in rows], float) * 1000.0
         by = {}
         for key in ("case", "failure"):
             for v in sorted({r[key] for r in rows}):
                 sel = np.array([r[key] == v for r in rows])
-                by[f"{key}={v}"] = {"n": int(sel.sum()), "median_ms": float(np.nanmedian(lat[sel])), "max_ms": float(np.nanmax(lat[sel]))}
+                by[f"{key}={v}"] = {
+                    "n": int(sel.sum()),
+                    "median_ms": float(np.nanmedian(lat[sel])),
+                    "max_ms": float(np.nanmax(lat[sel])),
+                }
         summary[f"{int(hz)}Hz"] = {
             "cases": len(rows),
             "detected": sum(r["detected"] for r in rows),
@@ -94,8 +111,15 @@ def main(argv=None) -> int:
         }
         if a.healthy_s > 0:
             t0 = time.perf_counter()
-            fl = Flight(imu_hz=hz, wind_ned_m_s=(5.0, 0.0, 0.0), gust_sd_m_s=1.5, mass_scale=1.1, inertia_scale=1.2,
-                        motor_time_constant_up_s=0.04, motor_time_constant_down_s=0.065)
+            fl = Flight(
+                imu_hz=hz,
+                wind_ned_m_s=(5.0, 0.0, 0.0),
+                gust_sd_m_s=1.5,
+                mass_scale=1.1,
+                inertia_scale=1.2,
+                motor_time_constant_up_s=0.04,
+                motor_time_constant_down_s=0.065,
+            )
             h = healthy_flight(frames["paper_x"], gains, settings, fl, 7, duration_s=a.healthy_s)
             h["wall_s"] = round(time.perf_counter() - t0, 1)
             summary[f"{int(hz)}Hz"]["healthy"] = h

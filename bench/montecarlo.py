@@ -62,7 +62,9 @@ def main(argv=None) -> int:
             out["dask_runs"] = dask_runs
             out["dask_runs_per_s"] = round(dask_runs / wall, 3)
             out["dask_wall_s"] = round(wall, 1)
-            out["dask_report_identical"] = json.dumps(build_report(remote, a.seed, [])) == json.dumps(build_report(local[:dask_runs], a.seed, []))
+            out["dask_report_identical"] = json.dumps(build_report(remote, a.seed, [])) == json.dumps(
+                build_report(local[:dask_runs], a.seed, [])
+            )
     out["load_average_1min_after"] = os.getloadavg()[0]
     out["projected_1000_runs_min_local"] = round(1000 / out["local_runs_per_s"] / 60, 1)
     print(json.dumps(out, indent=1))

@@ -99,7 +99,11 @@ def bench_rotorpy(af, n):
 
 
 def main() -> None:
-    af = dataclasses.replace(load_airframe(data_dir("failsafe") / "airframes" / "paper.toml"), motor_time_constant_up_s=TAU_S, motor_time_constant_down_s=TAU_S)
+    af = dataclasses.replace(
+        load_airframe(data_dir("failsafe") / "airframes" / "paper.toml"),
+        motor_time_constant_up_s=TAU_S,
+        motor_time_constant_down_s=TAU_S,
+    )
     n = int(DURATION_S / DT_S)
     print(
         f"physics benchmark: one vehicle, {DURATION_S:g} s simulated at a {DT_S * 1e3:g} ms RK4 step, motor lag {TAU_S * 1e3:g} ms"

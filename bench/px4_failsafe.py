@@ -101,7 +101,9 @@ def config_with(engaged_attitude: str | None) -> tuple[Path, Path | None]:
     if engaged_attitude is None:
         return DDS_DAEMON_CONFIG, None
     text = DDS_DAEMON_CONFIG.read_text()
-    lines = [f'engaged_attitude = "{engaged_attitude}"' if ln.startswith("engaged_attitude = ") else ln for ln in text.splitlines()]
+    lines = [
+        f'engaged_attitude = "{engaged_attitude}"' if ln.startswith("engaged_attitude = ") else ln for ln in text.splitlines()
+    ]
     fd, name = tempfile.mkstemp(prefix=".bench-", suffix=".toml", dir=DDS_DAEMON_CONFIG.parent)
     with os.fdopen(fd, "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -178,14 +180,18 @@ def main() -> int:
                         break
                     truth = truth_rows(px4, r["failure_sim_s"] - 0.5)
                     r["ekf2_z_axis_error_max_deg"] = ekf2_z_axis_error_deg(
-                        px4.work_dir / f"failsafe-{name}.tlog", truth, r["failure_sim_s"], r["failure_sim_s"] + r["descent_s"])
+                        px4.work_dir / f"failsafe-{name}.tlog", truth, r["failure_sim_s"], r["failure_sim_s"] + r["descent_s"]
+                    )
                     r["wall_s"] = round(time.monotonic() - t_wall, 1)
                     r["actuator_motors_sent_hz"] = daemon_send_rate_hz(px4.work_dir / f"failsafe-{name}.log", r)
                     rows.append(r)
                     keep = ("motor", "ok", "detection_latency_sim_ms", "applied_after_detection_sim_ms", "touchdown_speed_m_s",
                             "touchdown_tilt_deg", "touchdown_distance_m", "rest_tilt_deg", "descent_s", "ekf2_z_axis_error_max_deg",
                             "actuator_motors_sent_hz", "px4_outputs_hz", "px4_output_changes_hz", "wall_s")  # fmt: skip
-                    print(json.dumps({"flight": n, **{k: (round(r[k], 3) if isinstance(r[k], float) else r[k]) for k in keep}}), flush=True)
+                    print(
+                        json.dumps({"flight": n, **{k: (round(r[k], 3) if isinstance(r[k], float) else r[k]) for k in keep}}),
+                        flush=True,
+                    )
                 else:
                     continue
                 break

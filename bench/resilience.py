@@ -102,7 +102,9 @@ def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
     with ExitStack() as stack:
         stack.callback(procs.close)
         procs.start("relay", relay_argv(lb.link, ports, out), out / "relay.log")
-        procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--report", str(out / "sitl.json")], out / "sitl.log")
+        procs.start(
+            "sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--report", str(out / "sitl.json")], out / "sitl.log"
+        )
 
         def daemon(k: int):
             return procs.start(f"failsafe{k}", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
@@ -116,7 +118,9 @@ def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
             if time.monotonic() - t0 > 60:
                 raise RuntimeError("daemon 1 did not start")
             time.sleep(0.05)
-        asyncio.run(fly_up(f"udpin://127.0.0.1:{ports.gcs_client}", lb.takeoff_altitude_m, lb.settle_s, lb.timeout_s, lambda *a: None))
+        asyncio.run(
+            fly_up(f"udpin://127.0.0.1:{ports.gcs_client}", lb.takeoff_altitude_m, lb.settle_s, lb.timeout_s, lambda *a: None)
+        )
         subprocess.run([str(BIN / "failsafe"), "inject", "--motor", str(sc.failed_motor), "--connect",
                         f"udpin://127.0.0.1:{ports.gcs_client}"], capture_output=True, timeout=60, check=True)  # fmt: skip
         while t1.first("planned") is None:
@@ -171,7 +175,11 @@ def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
         rec["vehicle_cut_motors"] = bool(cut)
     else:
         names = [e["event"] for e in evs]
-        rec["events"] = [n for n in names if n in ("stop_deferred", "touchdown", "done", "landing_finished_before_stop", "stop_forced", "aborted", "stopped")]
+        rec["events"] = [
+            n
+            for n in names
+            if n in ("stop_deferred", "touchdown", "done", "landing_finished_before_stop", "stop_forced", "aborted", "stopped")
+        ]
     return rec
 
 
@@ -185,7 +193,9 @@ def blackout_cost(out: Path) -> dict:
 
     evs = events(out)
     planned = first(evs, "planned")
-    stale = next((e for e in evs if e["event"] == "telemetry_stale" and planned and e["sim_time_s"] > planned["sim_time_s"]), None)
+    stale = next(
+        (e for e in evs if e["event"] == "telemetry_stale" and planned and e["sim_time_s"] > planned["sim_time_s"]), None
+    )
     if stale is None:
         return {}
     resumed = next((e for e in evs if e["event"] == "telemetry_resumed" and e["time_s"] >= stale["sim_time_s"]), None)
@@ -215,9 +225,15 @@ def main() -> int:
     ap.add_argument("--direction", choices=("to_daemon", "to_vehicle", "both"), default="to_daemon")
     ap.add_argument("--delay-ms", type=float, default=20.0, help="link: mean one-way delay, both directions")
     ap.add_argument("--jitter-ms", type=float, default=10.0, help="link: delay uniform in delay +- jitter")
-    ap.add_argument("--reorder", action=argparse.BooleanOptionalAction, default=True, help="link: each datagram's delay drawn on its own")
-    ap.add_argument("--jitter-dir", choices=("both", "to_daemon", "to_vehicle"), default="both",
-                    help="link: the direction(s) with the jitter and loss (the other gets the delay alone)")
+    ap.add_argument(
+        "--reorder", action=argparse.BooleanOptionalAction, default=True, help="link: each datagram's delay drawn on its own"
+    )
+    ap.add_argument(
+        "--jitter-dir",
+        choices=("both", "to_daemon", "to_vehicle"),
+        default="both",
+        help="link: the direction(s) with the jitter and loss (the other gets the delay alone)",
+    )
     ap.add_argument("--tau", type=float, default=None, help="motor time constant, s, up and down (default: the airframe's)")
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--seed0", type=int, default=1)

@@ -222,7 +222,9 @@ def cmd_bound(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     sh, be = res["shipped"], res["best"]
-    print(f"shipped loop: {sh['outcome']}, {sh['altitude_lost_m']:.3f} m of altitude lost, touchdown {sh['touchdown_speed_m_s']:.2f} m/s")
+    print(
+        f"shipped loop: {sh['outcome']}, {sh['altitude_lost_m']:.3f} m of altitude lost, touchdown {sh['touchdown_speed_m_s']:.2f} m/s"
+    )
     print(
         f"best found:   {be['outcome']}, {be['altitude_lost_m']:.3f} m of altitude lost, touchdown {be['touchdown_speed_m_s']:.2f} m/s "
         f"({res['flights']} flights, {res['wall_time_s']:.0f} s)"
@@ -246,18 +248,31 @@ def cmd_montecarlo(args) -> int:
         raise ConfigError("--jobs", "jobs", args.jobs, "1..1024", "is out of range")
     if not 0 <= args.loopback <= args.runs:
         raise ConfigError("--loopback", "loopback", args.loopback, f"0..{args.runs} (at most --runs)", "is out of range")
-    r = main_montecarlo(args.runs, args.seed, args.jobs, args.dask, Path(args.report), Path(args.plots) if args.plots else None,
-                        loopback=args.loopback)
+    r = main_montecarlo(
+        args.runs,
+        args.seed,
+        args.jobs,
+        args.dask,
+        Path(args.report),
+        Path(args.plots) if args.plots else None,
+        loopback=args.loopback,
+    )
     lo, hi = r["wilson95"]
-    print(f"survived {r['survived']}/{r['runs']} = {100 * r['survival_rate']:.1f} % (Wilson 95 %: {100 * lo:.1f}-{100 * hi:.1f} %)")
+    print(
+        f"survived {r['survived']}/{r['runs']} = {100 * r['survival_rate']:.1f} % (Wilson 95 %: {100 * lo:.1f}-{100 * hi:.1f} %)"
+    )
     for c in r["costliest"][:8]:
-        print(f"  {c['factor']} {c['bin']}: {100 * c['rate']:.0f} % of {c['runs']} ({c['excess_crashes']:+.1f} crashes vs the overall rate)")
+        print(
+            f"  {c['factor']} {c['bin']}: {100 * c['rate']:.0f} % of {c['runs']} ({c['excess_crashes']:+.1f} crashes vs the overall rate)"
+        )
     lb = r.get("loopback")
     if lb:
         print(f"loopback: {lb['agree']}/{lb['runs']} cases agree with offline (landed or not): both landed {lb['both_landed']}, "
               f"offline only {lb['offline_only_landed']}, loopback only {lb['loopback_only_landed']}, neither {lb['neither_landed']}, "
               f"errors {lb['errors']}")  # fmt: skip
-        print("  run  clock      offline   loopback  detection ms (offline est. / loopback)  altitude lost m (offline / loopback)")
+        print(
+            "  run  clock      offline   loopback  detection ms (offline est. / loopback)  altitude lost m (offline / loopback)"
+        )
         for c in lb["cases"]:
             det = c.get("loopback_detection_latency_ms", math.nan)
             lost = c.get("loopback_altitude_lost_m", math.nan)
@@ -439,12 +454,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("bound", help="search (CMA-ES) the least altitude any torque sequence loses in the failure transient")
     sp.add_argument("--tau-ms", type=float, required=True, help="motor time constant, spin-up = spin-down, ms")
     sp.add_argument("--reaction-ms", type=float, required=True, help="reaction delay (detection + engagement), ms")
-    sp.add_argument("--window-ms", type=float, default=400.0, help="how long from engagement the torque is searched, ms; default 400")
+    sp.add_argument(
+        "--window-ms", type=float, default=400.0, help="how long from engagement the torque is searched, ms; default 400"
+    )
     sp.add_argument("--horizon-s", type=float, default=2.5, help="sim time over which the sink is judged, s; default 2.5")
     sp.add_argument("--generations", type=int, default=300, help="CMA-ES generations; default 300 (about 2 minutes)")
     sp.add_argument("--seed", type=int, default=1, help="CMA-ES seed; default 1")
     sp.add_argument(
-        "--sigma", type=float, default=0.3, help="CMA-ES initial step, a fraction of wmax^2; default 0.3 (0.05 searches closer to the loop)"
+        "--sigma",
+        type=float,
+        default=0.3,
+        help="CMA-ES initial step, a fraction of wmax^2; default 0.3 (0.05 searches closer to the loop)",
     )
     sp.add_argument("--json", help="write the result (both flights' figures and the best corrections) here")
     sp.add_argument("--plot", help="write the sink and tilt of both flights as a PNG here")
@@ -456,8 +476,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--dask", metavar="ADDRESS", help="send the runs to this Dask scheduler (pip install '.[dask]')")
     sp.add_argument("--report", required=True, help="JSON report; failed cases go to REPORT_failed/ beside it")
     sp.add_argument("--plots", help="folder for the PNG plots")
-    sp.add_argument("--loopback", type=int, default=0, metavar="K",
-                    help="also fly K of the drawn cases with the real processes (sitl run + failsafe run + relay); agreement table in the report")
+    sp.add_argument(
+        "--loopback",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also fly K of the drawn cases with the real processes (sitl run + failsafe run + relay); agreement table in the report",
+    )
     sp.set_defaults(func=cmd_montecarlo)
 
     rp = sub.add_parser("run", help="the vehicle process: MAVLink 2 over UDP (PX4 SITL ports), real time or lockstep")
@@ -539,4 +564,3 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # child processes are stopped by the finally blocks on the way out
         print("sitl: interrupted (SIGINT)", file=sys.stderr)
         return 130
-

@@ -118,7 +118,9 @@ def test_ardupilot_esc_telemetry_as_arducopter_sends_it_gives_rpm():
 def test_ardupilot_streams_outputs_and_control_request():
     ap, c = ArduPilotAdapter(AP_SETTINGS), codec()
     msgs = parse(ap.stream_requests(c))
-    intervals = {int(m.param1): m.param2 for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == d.MAV_CMD_SET_MESSAGE_INTERVAL}
+    intervals = {
+        int(m.param1): m.param2 for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == d.MAV_CMD_SET_MESSAGE_INTERVAL
+    }
     rate_us = 1e6 / AP_SETTINGS.control.rate_hz
     for mid in (d.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, d.MAVLINK_MSG_ID_LOCAL_POSITION_NED, d.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                 d.MAVLINK_MSG_ID_RAW_IMU):  # fmt: skip
@@ -139,7 +141,9 @@ def test_px4_adapter_is_todays_path():
     px4, c = Px4MavlinkAdapter(SETTINGS), codec()
     (mode,) = parse(px4.request_control(c))
     assert mode.command == d.MAV_CMD_DO_SET_MODE and mode.param2 == COMPANION_MODE  # OFFBOARD
-    hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_PX4, d.MAV_MODE_FLAG_SAFETY_ARMED, px4_custom_mode(6), 4, 3)
+    hb = d.MAVLink_heartbeat_message(
+        d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_PX4, d.MAV_MODE_FLAG_SAFETY_ARMED, px4_custom_mode(6), 4, 3
+    )
     assert px4.decode(wire(hb)) == [Status(True, 6, d.MAV_AUTOPILOT_PX4)]
     assert px4.refuses(d.MAV_AUTOPILOT_PX4, (1 << 24) | (13 << 16)) is None
     assert "v1.14" in px4.refuses(d.MAV_AUTOPILOT_PX4, (1 << 24) | (14 << 16))
@@ -192,7 +196,6 @@ def test_the_daemon_picks_the_adapter_from_the_first_heartbeat_or_keeps_the_forc
         assert any(m.get_type() == "PARAM_REQUEST_READ" for m in got)
     finally:
         daemon.stopped()
-
 
 
 @pytest.mark.parametrize(("version", "adapter"), [((1, 16, 1), "px4-dds"), ((1, 13, 3), "px4")])

@@ -572,7 +572,9 @@ def test_standing_at_contact_height_with_a_noisy_vertical_speed_is_a_touchdown_w
     found = []
     for k in range(40):
         vd = 0.6 if k % 2 else -0.4
-        found += _touchdowns(m.on_sample(sample(t + 0.01 * k, pos=(0, 0, m.landing.contact_down_m), vel=(0, 0, vd), omega=(0, 0, 8.0)), 0.2))
+        found += _touchdowns(
+            m.on_sample(sample(t + 0.01 * k, pos=(0, 0, m.landing.contact_down_m), vel=(0, 0, vd), omega=(0, 0, 8.0)), 0.2)
+        )
     assert bool(found) is lands
     if lands:
         assert found[0].fields["by"] == "contact_height" and found[0].fields["time_s"] == pytest.approx(t + 0.2, abs=0.011)
@@ -596,7 +598,11 @@ def test_a_model_detection_below_min_height_is_ignored_and_judged_again_higher_u
         assert m.phase is Phase.ENGAGING
     else:
         (ev,) = acts
-        assert ev.name == "detection_ignored" and "min_height_m" in ev.fields["reason"] and ev.fields["height_m"] == pytest.approx(0.125)
+        assert (
+            ev.name == "detection_ignored"
+            and "min_height_m" in ev.fields["reason"]
+            and ev.fields["height_m"] == pytest.approx(0.125)
+        )
         assert m.phase is Phase.MONITORING
         esc = m.on_detection(detection(4), 0.0)  # ESC evidence is not the model's: acted on at any height
         assert m.phase is Phase.ENGAGING and kinds(esc)[0] == "Event"

@@ -712,9 +712,7 @@ def test_far_future_timestamp_never_engages(daemon):
 
 # ---- 3. configuration and --connect -----------------------------------------------------------------
 def run_cli(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "failsafe", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
-    )
+    return subprocess.run([sys.executable, "-m", "failsafe", *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture

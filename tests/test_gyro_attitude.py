@@ -79,8 +79,10 @@ def test_older_samples_are_ignored_a_long_gap_ends_the_estimate_and_at_extrapola
         (lambda: ga.seed(math.nan, (1, 0, 0, 0), (0, 0, 0)), r"time_s = nan"),
         (lambda: ga.seed(0.0, (0, 0, 0, 0), (0, 0, 0)), r"quat_wxyz = \(0, 0, 0, 0\).*norm"),
         (lambda: ga.seed(0.0, (1, 0, 0, 0), (0, math.inf, 0)), r"omega_frd_rad_s = .*3 finite rates"),
-        (lambda: ga.propagate(ga.seed(0.0, (1, 0, 0, 0), (0, 0, 0)), 0.01, (0, 0, math.nan), max_gap_s=0.05),
-         r"gyro_frd_rad_s = .*3 finite rates"),
+        (
+            lambda: ga.propagate(ga.seed(0.0, (1, 0, 0, 0), (0, 0, 0)), 0.01, (0, 0, math.nan), max_gap_s=0.05),
+            r"gyro_frd_rad_s = .*3 finite rates",
+        ),
         (lambda: ga.propagate(ga.seed(0.0, (1, 0, 0, 0), (0, 0, 0)), 0.01, (0, 0), max_gap_s=0.05), r"gyro_frd_rad_s"),
         (lambda: ga.at(ga.seed(0.0, (1, 0, 0, 0), (0, 0, 0)), math.inf), r"time_s = inf"),
     ],
@@ -110,7 +112,9 @@ def _att_msg(time_s, q_wxyz, omega):
 def _imu_msg(time_s, gyro):
     from failsafe.mavlink import dialect as d
 
-    return d.MAVLink_highres_imu_message(int(round(time_s * 1e6)), 0.0, 0.0, -9.8, *gyro, 0.2, 0.0, 0.4, 1013.0, 0.0, 0.0, 20.0, 0x3F, 0)
+    return d.MAVLink_highres_imu_message(
+        int(round(time_s * 1e6)), 0.0, 0.0, -9.8, *gyro, 0.2, 0.0, 0.4, 1013.0, 0.0, 0.0, 20.0, 0x3F, 0
+    )
 
 
 def test_px4_dds_adapter_flies_on_the_integrated_gyros_while_engaged_and_on_px4s_attitude_otherwise():

@@ -64,7 +64,11 @@ def test_no_import_cycles_in_the_product():
 
 
 def test_the_cycle_finder_finds_a_cycle(tmp_path, monkeypatch):
-    for name, body in (("cyc_a", "from cyc_b import x\ny = 1\n"), ("cyc_b", "from cyc_a import y\nx = 1\n"), ("cyc_c", "import cyc_a\n")):
+    for name, body in (
+        ("cyc_a", "from cyc_b import x\ny = 1\n"),
+        ("cyc_b", "from cyc_a import y\nx = 1\n"),
+        ("cyc_c", "import cyc_a\n"),
+    ):
         (tmp_path / name).mkdir()
         (tmp_path / name / "__init__.py").write_text(body)
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -124,7 +124,9 @@ def test_offline_actuation_delays_and_a_frozen_reaction_are_refused_in_loopback(
 
 def test_actuation_motor_lag_is_flown_and_told_to_the_daemon(tmp_path):
     sc = scenario("hover_failure")
-    sc = dataclasses.replace(sc, actuation=dataclasses.replace(sc.actuation, motor_time_constant_up_s=0.04, motor_time_constant_down_s=0.06))
+    sc = dataclasses.replace(
+        sc, actuation=dataclasses.replace(sc.actuation, motor_time_constant_up_s=0.04, motor_time_constant_down_s=0.06)
+    )
     plant = load_sitl_config(sitl_config(sc, Ports(1, 2, 3, 4), tmp_path)).load_airframe()
     daemon_cfg = tomllib.loads(failsafe_config(sc, Ports(1, 2, 3, 4), tmp_path, lockstep=True).read_text())
     model = load_airframe(daemon_cfg["airframe"])

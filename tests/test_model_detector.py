@@ -35,8 +35,16 @@ MISMATCH = dict(mass_scale=1.08, inertia_scale=1.15, motor_time_constant_up_s=0.
 @pytest.mark.parametrize("kind", ["motor_off", "propeller_loss"])
 def test_names_the_dead_motor_fast_at_100_hz(frame, kind):
     for motor in (1, 2, 3, 4):
-        r = failure_case(FRAMES[frame], GAINS, MODEL, Flight(imu_hz=100.0, wind_ned_m_s=(4.0, 0.0, 0.0), gust_sd_m_s=1.0, **MISMATCH),
-                         seed=motor, motor=motor, kind=kind, vel_ned_m_s=(3.0, 0.0, 0.0))
+        r = failure_case(
+            FRAMES[frame],
+            GAINS,
+            MODEL,
+            Flight(imu_hz=100.0, wind_ned_m_s=(4.0, 0.0, 0.0), gust_sd_m_s=1.0, **MISMATCH),
+            seed=motor,
+            motor=motor,
+            kind=kind,
+            vel_ned_m_s=(3.0, 0.0, 0.0),
+        )
         assert r["false_alarms"] == 0
         assert r["detected"] and r["right"], (motor, r)
         assert 0.0 < r["latency_s"] <= 0.08, (motor, r["latency_s"])

@@ -52,7 +52,9 @@ def local_results():
 @pytest.mark.slow
 def test_same_report_for_any_jobs(local_results):
     two = campaign(RUNS, 11, jobs=2, progress=False)
-    assert json.dumps(build_report(two, 11, []), sort_keys=True) == json.dumps(build_report(local_results, 11, []), sort_keys=True)
+    assert json.dumps(build_report(two, 11, []), sort_keys=True) == json.dumps(
+        build_report(local_results, 11, []), sort_keys=True
+    )
     table = by_factor([r["row"] for r in local_results])
     for name, cells in table.items():
         assert sum(c["runs"] for c in cells.values()) == RUNS, name
@@ -63,7 +65,9 @@ def test_dask_local_cluster_gives_the_same_report(local_results):
     distributed = pytest.importorskip("dask.distributed", reason="dask is not installed: pip install -e '.[dask]'")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
         via_dask = campaign(RUNS, 11, dask_address=cluster.scheduler_address, progress=False)
-    assert json.dumps(build_report(via_dask, 11, []), sort_keys=True) == json.dumps(build_report(local_results, 11, []), sort_keys=True)
+    assert json.dumps(build_report(via_dask, 11, []), sort_keys=True) == json.dumps(
+        build_report(local_results, 11, []), sort_keys=True
+    )
 
 
 @pytest.mark.slow
@@ -73,7 +77,9 @@ def test_a_failed_case_replays_exactly(tmp_path):
     assert not r["row"]["survived"], r["row"]
     (path,) = write_failed([r], tmp_path / "failed")
     out = tmp_path / "replay.json"
-    proc = subprocess.run([str(SITL), "scenario", path, "--offline", "--report", str(out)], cwd=tmp_path, capture_output=True, text=True)
+    proc = subprocess.run(
+        [str(SITL), "scenario", path, "--offline", "--report", str(out)], cwd=tmp_path, capture_output=True, text=True
+    )
     assert proc.returncode == 1, proc.stderr  # `sitl scenario` exits 1 when the vehicle did not land
     replay = json.loads(out.read_text())
     assert replay["outcome"] == r["row"]["outcome"]
@@ -84,8 +90,25 @@ def test_a_failed_case_replays_exactly(tmp_path):
 @pytest.mark.slow
 def test_cli_writes_report_plots_and_rejects_bad_runs(tmp_path):
     report = tmp_path / "mc" / "report.json"
-    r = subprocess.run([str(SITL), "montecarlo", "--runs", "2", "--seed", "5", "--jobs", "1", "--report", str(report), "--plots", str(tmp_path / "plots")],
-                       capture_output=True, text=True, cwd=tmp_path)
+    r = subprocess.run(
+        [
+            str(SITL),
+            "montecarlo",
+            "--runs",
+            "2",
+            "--seed",
+            "5",
+            "--jobs",
+            "1",
+            "--report",
+            str(report),
+            "--plots",
+            str(tmp_path / "plots"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     assert "Wilson 95 %" in r.stdout
     data = json.loads(report.read_text())
@@ -128,7 +151,9 @@ def test_a_loopback_case_is_the_drawn_case_on_the_relay(tmp_path):
     assert lb.sitl["wind"]["wind_ned_m_s"] == c["wind_ned_m_s"] and lb.sitl["wind"]["gust_sd_m_s"] == c["gust_sd_m_s"]
     assert lb.sitl["esc"]["telemetry"] == ("none" if c["esc_rate_hz"] == 0.0 else "dshot")
     assert lb.sitl["telemetry"]["highres_imu_hz"] == c["imu_hz"]
-    assert lb.sitl["telemetry"]["actuator_output_status_hz"] == 100.0  # as the daemon asks for it, long before a failure in flight
+    assert (
+        lb.sitl["telemetry"]["actuator_output_status_hz"] == 100.0
+    )  # as the daemon asks for it, long before a failure in flight
     # 20.9 ms + up to 5.5 ms each way: the daemon would have redesigned for 50 ms while monitoring
     assert lb.failsafe["control"]["loop_delay_s"] == loopback_design_delay_s(c) == pytest.approx(0.05)
     assert not loopback_lockstep(c)  # a lossy, delaying link flies in real time
@@ -141,8 +166,13 @@ def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     no ESC telemetry, 21 ms +- 5.5 ms and 4 % loss each way) flown by `sitl run`, `sitl relay`
     and `failsafe run` in real time; the offline part of the report is the one without it."""
     report = tmp_path / "lb" / "report.json"
-    r = subprocess.run([str(SITL), "montecarlo", "--runs", "1", "--seed", "1", "--jobs", "1", "--loopback", "1", "--report", str(report)],
-                       capture_output=True, text=True, cwd=tmp_path, timeout=400)
+    r = subprocess.run(
+        [str(SITL), "montecarlo", "--runs", "1", "--seed", "1", "--jobs", "1", "--loopback", "1", "--report", str(report)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=400,
+    )
     assert r.returncode == 0, r.stderr
     assert "loopback: " in r.stdout and "cases agree with offline" in r.stdout
     data = json.loads(report.read_text())
@@ -155,7 +185,9 @@ def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     assert row["loopback_detected_motor"] == row["failed_motor"], row  # the daemon's own detector, no ESC telemetry
     assert 0.0 < row["loopback_detection_latency_ms"] <= 500.0
     assert row["relay_dropped_to_daemon"] > 0  # the drawn loss is on the relay
-    assert lb["runs"] == 1 and lb["both_landed"] + lb["offline_only_landed"] + lb["loopback_only_landed"] + lb["neither_landed"] == 1
+    assert (
+        lb["runs"] == 1 and lb["both_landed"] + lb["offline_only_landed"] + lb["loopback_only_landed"] + lb["neither_landed"] == 1
+    )
     assert Path(row["scenario"]).exists()
     # the offline part does not depend on --loopback
     plain = campaign(1, 1, jobs=1, progress=False)

@@ -164,7 +164,9 @@ def test_plan_to_site_names_the_bound_actually_exceeded(vel, bound):
 
 def test_plan_to_site_finds_a_plan_that_needs_nearly_the_longest_duration():
     """The doubling search used to stop at 64 s and reject a plan that 120 s allows."""
-    plan = plan_to_site((0, 0, -30.0), (0, 0, 0), (0, 0, -0.6), max_speed_m_s=2.0, max_descent_rate_m_s=0.6, max_acceleration_m_s2=1.0)
+    plan = plan_to_site(
+        (0, 0, -30.0), (0, 0, 0), (0, 0, -0.6), max_speed_m_s=2.0, max_descent_rate_m_s=0.6, max_acceleration_m_s2=1.0
+    )
     assert 64.0 < plan.duration_s <= 120.0
     assert plan.segments[0].peak_descent_rate_m_s() <= 0.6 * 1.001
 

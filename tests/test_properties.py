@@ -101,8 +101,13 @@ def test_controllers_give_bounded_motor_speeds(name, pos, vel, q, w, ref, steps)
 # ---- detector ----------------------------------------------------------------------------------
 detector_input = st.one_of(
     st.builds(EscInfo, fl(0, 1e6), st.integers(0, 3), st.integers(0, 255), st.tuples(*[st.integers(0, 2**16 - 1)] * 4)),
-    st.builds(EscStatus, fl(0, 1e6), st.integers(0, 3), st.tuples(*[st.integers(-(2**31), 2**31 - 1)] * 4),
-              st.tuples(*[fl(-1e3, 1e3)] * 4)),  # fmt: skip
+    st.builds(
+        EscStatus,
+        fl(0, 1e6),
+        st.integers(0, 3),
+        st.tuples(*[st.integers(-(2**31), 2**31 - 1)] * 4),
+        st.tuples(*[fl(-1e3, 1e3)] * 4),
+    ),  # fmt: skip
     st.builds(ActuatorOutputs, fl(0, 1e6), st.tuples(*[fl(-1e4, 1e4)] * 4)),
     st.tuples(st.text(max_size=60), fl(0, 1e6)),
 )
@@ -191,10 +196,28 @@ def _frame(kind, v, enc_vehicle, enc_other, last_fraction):
 
 
 datagram = st.tuples(
-    st.sampled_from(["heartbeat", "landed", "attitude", "position", "imu", "esc_info", "outputs", "esc_status", "statustext",
-                     "ack", "garbage"]),  # fmt: skip
-    st.tuples(u32, u32, st.lists(f32, min_size=13, max_size=13),
-              st.text(max_size=50).filter(lambda s: not STATUSTEXT_RE.search(s)), fl(0.0, 1.0)),  # fmt: skip
+    st.sampled_from(
+        [
+            "heartbeat",
+            "landed",
+            "attitude",
+            "position",
+            "imu",
+            "esc_info",
+            "outputs",
+            "esc_status",
+            "statustext",
+            "ack",
+            "garbage",
+        ]
+    ),  # fmt: skip
+    st.tuples(
+        u32,
+        u32,
+        st.lists(f32, min_size=13, max_size=13),
+        st.text(max_size=50).filter(lambda s: not STATUSTEXT_RE.search(s)),
+        fl(0.0, 1.0),
+    ),  # fmt: skip
 )
 
 

@@ -195,7 +195,9 @@ def test_px4_dds_adapter_refuses_autopilots_without_direct_actuator_and_needs_it
     with pytest.raises(ConfigError, match="offboard_rate_hz"):
         from failsafe.core.settings import Px4DdsSettings
 
-        from_dict(Px4DdsSettings, {"domain_id": 0, "namespace": "", "thr_mdl_fac": 1.0, "offboard_rate_hz": 2.0, "loopback_only": True})
+        from_dict(
+            Px4DdsSettings, {"domain_id": 0, "namespace": "", "thr_mdl_fac": 1.0, "offboard_rate_hz": 2.0, "loopback_only": True}
+        )
 
 
 def test_px4_dds_adapter_streams_offboard_control_mode_from_start_on_a_real_dds_participant():

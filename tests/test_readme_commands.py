@@ -29,7 +29,14 @@ def run(*args, timeout=300):
 
 
 def test_readme_names_the_commands_tested_here():
-    for cmd in ("failsafe airframe", "failsafe design --airframe", "sitl scenario", "--offline", "sitl min-altitude", "sitl table"):
+    for cmd in (
+        "failsafe airframe",
+        "failsafe design --airframe",
+        "sitl scenario",
+        "--offline",
+        "sitl min-altitude",
+        "sitl table",
+    ):
         assert cmd in README, cmd
 
 
@@ -52,8 +59,24 @@ def test_failsafe_airframe(airframe):
     "args",
     [
         ["--airframe", "failsafe/data/airframes/paper.toml"],
-        ["--airframe", "failsafe/data/airframes/paper_x.toml", "--failed-motor", "1", "--control-period", "0.01", "--loop-delay", "0.05"],
-        ["--airframe", "failsafe/data/airframes/paper_x.toml", "--gains", "failsafe/data/controllers/reduced_attitude.toml", "--failed-motor", "3"],
+        [
+            "--airframe",
+            "failsafe/data/airframes/paper_x.toml",
+            "--failed-motor",
+            "1",
+            "--control-period",
+            "0.01",
+            "--loop-delay",
+            "0.05",
+        ],
+        [
+            "--airframe",
+            "failsafe/data/airframes/paper_x.toml",
+            "--gains",
+            "failsafe/data/controllers/reduced_attitude.toml",
+            "--failed-motor",
+            "3",
+        ],
     ],
 )
 def test_failsafe_design(args):
@@ -63,7 +86,9 @@ def test_failsafe_design(args):
     out = r.stdout
     assert "stable over thrust 0.8-1.2 and mass +-10%: yes" in out
     assert re.search(r"margins at the torque input: gain x[0-9.]+ \.\. x\S+, phase [0-9.]+ deg", out)
-    lag = re.search(r"true motor lag for which these gains stay stable: ([0-9.]+) \.\. ([0-9.]+) ms \(designed for ([0-9.]+) ms\)", out)
+    lag = re.search(
+        r"true motor lag for which these gains stay stable: ([0-9.]+) \.\. ([0-9.]+) ms \(designed for ([0-9.]+) ms\)", out
+    )
     assert lag and float(lag.group(1)) <= float(lag.group(3)) < float(lag.group(2))
 
 
@@ -102,7 +127,9 @@ def test_sitl_min_altitude(tmp_path):
         "--low", "1.0", "--high", "3.0", "--tolerance", "1.5", "--work-dir", str(tmp_path), timeout=900,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
-    assert re.search(r"^result: (survived from the lowest altitude tried|minimum survivable hover altitude)", r.stdout, re.M), r.stdout
+    assert re.search(r"^result: (survived from the lowest altitude tried|minimum survivable hover altitude)", r.stdout, re.M), (
+        r.stdout
+    )
 
 
 @pytest.mark.slow
@@ -120,7 +147,10 @@ def test_sitl_envelope_rewrites_the_readme_block(tmp_path):
 def test_make_demo_command_lands(tmp_path):
     """`make demo` runs exactly this: the quad-X hover failure with its motor lag, in wind, in loopback."""
     makefile = (ROOT / "Makefile").read_text()
-    assert "sitl scenario sitl/data/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo" in makefile
+    assert (
+        "sitl scenario sitl/data/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo"
+        in makefile
+    )
     r = run(
         str(BIN / "sitl"), "scenario", "sitl/data/scenarios/hover_failure_x.toml",
         "--report", str(tmp_path / "demo.json"), "--plots", str(tmp_path), "--work-dir", str(tmp_path / "run"), timeout=900,
@@ -166,7 +196,10 @@ def test_sitl_bound_searches_and_reports(tmp_path):
     [
         (["--tau-ms", "30", "--reaction-ms", "0"], r"reaction_s = 0\.0: allowed \(0, 0\.5\] s"),
         (["--tau-ms", "900", "--reaction-ms", "30"], r"tau_s = 0\.9: allowed 0-0\.5 s"),
-        (["--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "2000"], r"window_s = 2\.0: allowed 0\.01 s to horizon_s - 1 s = 1\.5 s"),
+        (
+            ["--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "2000"],
+            r"window_s = 2\.0: allowed 0\.01 s to horizon_s - 1 s = 1\.5 s",
+        ),
         (["--tau-ms", "30", "--reaction-ms", "30", "--generations", "0"], r"generations = 0: allowed >= 1"),
         (["--tau-ms", "30", "--reaction-ms", "30", "--sigma", "0"], r"sigma = 0\.0: allowed \(0, 1\]"),
     ],

@@ -202,7 +202,10 @@ def _with_link(tmp_path, table: str):
 
 
 def test_loopback_link_table_is_strict(tmp_path):
-    sc = _with_link(tmp_path, "[loopback.link]\nseed = 3\nto_daemon = { loss = 0.2 }\nto_vehicle = { delay_s = 0.02, jitter_s = 0.01, reorder = true }\n")
+    sc = _with_link(
+        tmp_path,
+        "[loopback.link]\nseed = 3\nto_daemon = { loss = 0.2 }\nto_vehicle = { delay_s = 0.02, jitter_s = 0.01, reorder = true }\n",
+    )
     assert sc.loopback.link.to_daemon == Impairment(loss=0.2) and sc.loopback.link.to_vehicle.reorder
     with pytest.raises(ConfigError, match=r"loopback.link.to_daemon.los = 0.2 is an unknown key"):
         _with_link(tmp_path, "[loopback.link]\nto_daemon = { los = 0.2 }\n")

@@ -255,7 +255,9 @@ def test_overrides(base_cfg):
     assert v.cmd_frac == (u, u, u, 0.6)
     # after 10 periods the lagging rotor is within a few time constants of its command
     lag_s = v.af.motor_time_constant_up_s
-    assert v.esc_rpm[3] == pytest.approx(0.6 * v.w_max * RAD_S_TO_RPM, rel=max(1e-3, 2.0 * math.exp(-0.1 / lag_s) if lag_s else 0.0))
+    assert v.esc_rpm[3] == pytest.approx(
+        0.6 * v.w_max * RAD_S_TO_RPM, rel=max(1e-3, 2.0 * math.exp(-0.1 / lag_s) if lag_s else 0.0)
+    )
     v.drain_events()
     # the stream stops: after COM_OF_LOSS_T the motors are cut and OFFBOARD is left
     run(v, 0.15)

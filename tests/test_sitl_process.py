@@ -373,7 +373,13 @@ def test_without_esc_telemetry_no_esc_message_and_no_failure_told(tmp_path):
     path.write_text(tomli_w.dumps(cfg))
     gcs = MavClient(245, 190)
     sitl = SitlProcess(
-        "--start", "sitl/data/starts/hover.toml", "--param", "SYS_FAILURE_EN=1", onboard_remote=1, gcs_remote=gcs.port, config=path
+        "--start",
+        "sitl/data/starts/hover.toml",
+        "--param",
+        "SYS_FAILURE_EN=1",
+        onboard_remote=1,
+        gcs_remote=gcs.port,
+        config=path,
     )
     try:
         sitl.start()

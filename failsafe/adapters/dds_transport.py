@@ -180,9 +180,21 @@ class Px4DdsTransport:
         p = list(params) + [0.0] * (7 - len(params))
         self._writers["vehicle_command"].write(
             VehicleCommand(
-                timestamp=timestamp_us, param1=p[0], param2=p[1], param3=p[2], param4=p[3], param5=p[4], param6=p[5],
-                param7=p[6], command=command, target_system=self.target_system, target_component=target_component,
-                source_system=self.source_system, source_component=self.source_component, confirmation=0, from_external=True,
+                timestamp=timestamp_us,
+                param1=p[0],
+                param2=p[1],
+                param3=p[2],
+                param4=p[3],
+                param5=p[4],
+                param6=p[5],
+                param7=p[6],
+                command=command,
+                target_system=self.target_system,
+                target_component=target_component,
+                source_system=self.source_system,
+                source_component=self.source_component,
+                confirmation=0,
+                from_external=True,
             )  # fmt: skip
         )
         with self._lock:
@@ -190,7 +202,9 @@ class Px4DdsTransport:
 
     def set_offboard(self, timestamp_us: int = 0) -> None:
         """Switch PX4 to OFFBOARD (VEHICLE_CMD_DO_SET_MODE, custom main mode 6)."""
-        self.command(VEHICLE_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_CUSTOM_MAIN_MODE_OFFBOARD, timestamp_us=timestamp_us)
+        self.command(
+            VEHICLE_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_CUSTOM_MAIN_MODE_OFFBOARD, timestamp_us=timestamp_us
+        )
 
     def arm(self, arm: bool = True, *, force: bool = False, timestamp_us: int = 0) -> None:
         self.command(VEHICLE_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, 21196.0 if force else 0.0, timestamp_us=timestamp_us)

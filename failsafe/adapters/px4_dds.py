@@ -70,7 +70,9 @@ class Px4DdsAdapter(Adapter):
         super().__init__(settings)
         cfg = getattr(settings, "px4_dds", None)
         if cfg is None:
-            raise Px4DdsAdapterError("link.autopilot = 'px4-dds' needs a [px4_dds] table in the config (failsafe/data/failsafe_px4_dds.toml)")
+            raise Px4DdsAdapterError(
+                "link.autopilot = 'px4-dds' needs a [px4_dds] table in the config (failsafe/data/failsafe_px4_dds.toml)"
+            )
         self.cfg = cfg
         self.transport = None
         self.off_motors: frozenset[int] = frozenset()  # 1-based motors sent as NaN while engaged
@@ -211,7 +213,11 @@ class Px4DdsAdapter(Adapter):
     def release(self, codec) -> list[bytes]:
         self.off_motors = frozenset()
         self.gyro = None
-        return [codec.command(d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER)]
+        return [
+            codec.command(
+                d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER
+            )
+        ]
 
     def refuses(self, autopilot: int, flight_sw_version: int) -> str | None:
         if autopilot != d.MAV_AUTOPILOT_PX4:

@@ -243,7 +243,9 @@ class FailsafeMachine:
                 acts += [Event("heartbeat_before_mode", {"main_mode": main_mode, "after_ack_s": round(now_s - self.confirmed_at, 3),
                                                          "action": "asked again"}), SetMode(PX4_MAIN_MODE_OFFBOARD)]  # fmt: skip
             else:
-                acts += self._abort(f"vehicle left OFFBOARD (main mode {main_mode}) during {self.phase.value}: handing control back")
+                acts += self._abort(
+                    f"vehicle left OFFBOARD (main mode {main_mode}) during {self.phase.value}: handing control back"
+                )
         elif self.phase in (Phase.ENGAGING, Phase.LANDING) and not armed:
             acts += self._abort(f"vehicle disarmed during {self.phase.value}")
         elif self.phase is Phase.TOUCHDOWN and not armed:
@@ -579,14 +581,21 @@ class FailsafeMachine:
             self.landed_since_s = None
         settled = self.landed_since_s is not None and sample.time_s - self.landed_since_s >= td.landed_hold_s
         # the plan aims below contact: staying at contact height is standing on the ground, whatever the speed reads
-        self.contact_since_s = (self.contact_since_s if self.contact_since_s is not None else sample.time_s) if at_contact else None
-        stalled = td.contact_hold_s > 0.0 and self.contact_since_s is not None and sample.time_s - self.contact_since_s >= td.contact_hold_s
+        self.contact_since_s = (
+            (self.contact_since_s if self.contact_since_s is not None else sample.time_s) if at_contact else None
+        )
+        stalled = (
+            td.contact_hold_s > 0.0
+            and self.contact_since_s is not None
+            and sample.time_s - self.contact_since_s >= td.contact_hold_s
+        )
         spin = abs(st.omega_frd_rad_s[2])
         self.spin_peak_rad_s = max(self.spin_peak_rad_s, spin)
         # only with the running pair still near its hover speed: in the air the spin follows the rotors' drag torque
         # (~w^2), so the spin also sags when the loop cuts the thrust; on the ground friction stops it under full thrust
         pushing = self.last_controls is not None and (
-            max(self.last_controls) * self.airframe.motor_speed_max_rad_s >= 0.9 * self.airframe.hover_motor_speed_birotor_rad_s)
+            max(self.last_controls) * self.airframe.motor_speed_max_rad_s >= 0.9 * self.airframe.hover_motor_speed_birotor_rad_s
+        )
         spin_stopped = (td.spin_stop_fraction > 0.0 and pushing and st.pos_ned_m[2] >= lp.contact_down_m - td.spin_stop_height_m
                         and spin < td.spin_stop_fraction * self.spin_peak_rad_s)  # fmt: skip
         if on_ground or settled or stalled or spin_stopped:

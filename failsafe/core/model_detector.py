@@ -117,7 +117,12 @@ class ModelDetector:
         self.geom = [(m.pos_frd_m[0], m.pos_frd_m[1], m.spin_sign) for m in motors]
         self.friction = airframe.body_friction_diag_n_m_s
         self.t_hover_n = airframe.mass_kg * airframe.gravity_m_s2 / 4.0
-        sd = (settings.angular_accel_sd_rad_s2, settings.angular_accel_sd_rad_s2, settings.yaw_accel_sd_rad_s2, settings.specific_force_sd_m_s2)
+        sd = (
+            settings.angular_accel_sd_rad_s2,
+            settings.angular_accel_sd_rad_s2,
+            settings.yaw_accel_sd_rad_s2,
+            settings.specific_force_sd_m_s2,
+        )
         self.weight = tuple(1.0 / (v * v) for v in sd)
         self.sig = [(y / ix, -x / iy, s * (kq / kt) / iz, 1.0 / self.mass) for x, y, s in self.geom]
         self.sig_norm = [sum(w * d * d for w, d in zip(self.weight, sig)) for sig in self.sig]

@@ -109,7 +109,9 @@ class FailsafeService:
         self.gains = load_gains(settings.control.controller, settings.path(settings.control.gains))
         self.machine = FailsafeMachine(settings, self.airframe, self.gains)
         af = self.airframe
-        esc = FailureDetector(settings.detection, af.motor_speed_max_rad_s, 4, af.motor_time_constant_up_s, af.motor_time_constant_down_s)
+        esc = FailureDetector(
+            settings.detection, af.motor_speed_max_rad_s, 4, af.motor_time_constant_up_s, af.motor_time_constant_down_s
+        )
         model = ModelDetector(settings.detection.model, af) if settings.detection.model.enabled else None
         self.detector = FusedDetector(esc, model)
         t = settings.telemetry
@@ -133,7 +135,9 @@ class FailsafeService:
         self.peer_seen_wall = -1e9
         if tlog_path is None:
             stamp = time.strftime("%Y%m%d-%H%M%S")
-            tlog_path = Path(settings.log.tlog_dir).resolve() / f"failsafe-{stamp}-{os.getpid()}.tlog"  # relative: to the working directory
+            tlog_path = (
+                Path(settings.log.tlog_dir).resolve() / f"failsafe-{stamp}-{os.getpid()}.tlog"
+            )  # relative: to the working directory
         self.tlog_path = Path(tlog_path)
         self.tlog: TlogWriter | None = None
         self.transport: asyncio.DatagramTransport | None = None
@@ -222,7 +226,9 @@ class FailsafeService:
         self._stop_fast_path("daemon stopping")
         self._act(self.machine.shutdown(reason))
         self.adapter.close()
-        self.log("stopped", counters={**self.counters, **getattr(self.adapter, "counters", {})}, dropped=dict(self.assembler.dropped))
+        self.log(
+            "stopped", counters={**self.counters, **getattr(self.adapter, "counters", {})}, dropped=dict(self.assembler.dropped)
+        )
         if self.transport is not None:
             self.transport.close()
         if self.tlog is not None:
@@ -438,8 +444,14 @@ class FailsafeService:
         has not come (lost or late), so the loop steps on a dead-reckoned one (predict_sample)
         for up to telemetry.predict_max_s past the last real sample."""
         m, real = self.machine, self.real_sample
-        if (self.s.link.lockstep or real is None or m.last_sample is None or m.phase not in ACTIVE_PHASES or m.stale
-                or now - self.last_fed_wall < 1.5 * period - 1e-4):  # fmt: skip  (stale: the safe descent flies)
+        if (
+            self.s.link.lockstep
+            or real is None
+            or m.last_sample is None
+            or m.phase not in ACTIVE_PHASES
+            or m.stale
+            or now - self.last_fed_wall < 1.5 * period - 1e-4
+        ):  # fmt: skip  (stale: the safe descent flies)
             return False
         dt = m.last_sample.time_s + period - real.time_s
         p = m.predictor  # control.predict_state: the airframe model over the commands in flight
@@ -675,9 +687,17 @@ class FailsafeService:
     def _maybe_px4_dds(self, v: AutopilotVersion) -> None:
         """link.autopilot = "auto": a PX4 of v1.14 or later takes no SET_ACTUATOR_CONTROL_TARGET, so with a
         [px4_dds] table in the config the daemon switches to the px4-dds adapter (only while monitoring)."""
-        if self.autopilot_forced or self.adapter.name != "px4" or self.s.px4_dds is None or self.machine.phase is not Phase.MONITORING:
+        if (
+            self.autopilot_forced
+            or self.adapter.name != "px4"
+            or self.s.px4_dds is None
+            or self.machine.phase is not Phase.MONITORING
+        ):
             return
-        if self.status.autopilot != dialect.MAV_AUTOPILOT_PX4 or overrides_refused(dialect.MAV_AUTOPILOT_PX4, v.flight_sw_version) is None:
+        if (
+            self.status.autopilot != dialect.MAV_AUTOPILOT_PX4
+            or overrides_refused(dialect.MAV_AUTOPILOT_PX4, v.flight_sw_version) is None
+        ):
             return
         self.adapter.close()
         self.adapter = make_adapter("px4-dds", self.s)
@@ -712,7 +732,10 @@ class FailsafeService:
     def _check_reboot(self) -> None:
         if self.assembler.resyncs != self._resyncs_seen:
             self._resyncs_seen = self.assembler.resyncs
-            self.log("vehicle_clock_resync", note="its clock jumped and the new one persists (a reboot, or a backlog read after our restart): every stream is requested again")
+            self.log(
+                "vehicle_clock_resync",
+                note="its clock jumped and the new one persists (a reboot, or a backlog read after our restart): every stream is requested again",
+            )
             self._request_streams()
 
     # ---- tasks ----------------------------------------------------------------------------------

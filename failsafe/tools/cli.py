@@ -113,9 +113,13 @@ def cmd_design(args) -> int:
         f"at {m['crossover_rad_s']:.1f} rad/s, extra delay tolerated {m['delay_margin_s'] * 1e3:.1f} ms"
     )
     lo, hi = D.tolerated_lag_range_s(d, dt)
-    print(f"  true motor lag for which these gains stay stable: {lo * 1e3:.1f} .. {hi * 1e3:.1f} ms (designed for {d.motor_tau_s * 1e3:g} ms)")
+    print(
+        f"  true motor lag for which these gains stay stable: {lo * 1e3:.1f} .. {hi * 1e3:.1f} ms (designed for {d.motor_tau_s * 1e3:g} ms)"
+    )
     if d.buffer_len:
-        print("  (the position-loop eigenvalues below use the delay-free continuous model: a delay has no finite continuous form)")
+        print(
+            "  (the position-loop eigenvalues below use the delay-free continuous model: a delay has no finite continuous form)"
+        )
     full = np.linalg.eigvals(D.full_loop_matrix(af, b, eq, d.k[:, : d.n_plant], kp, kd, ki, 1.0, d.motor_tau_s))
     print(f"  closed-loop attitude eigenvalues (log z / dt): {_rates(att)} 1/s")
     print(f"  with the position PID (kp {kp:g}, kd {kd:g}, ki {ki:g}), turning frame: {_rates(full)} 1/s")
@@ -177,13 +181,18 @@ def cmd_run(args) -> int:
     if args.system_id is not None:  # the vehicle's MAVLink system id; the companion shares it (link.system_id too)
         if not 1 <= args.system_id <= 255:
             raise SystemExit(f"error: --system-id = {args.system_id} (allowed: 1..255)")
-        settings = dataclasses.replace(settings, link=dataclasses.replace(settings.link, system_id=args.system_id, vehicle_system_id=args.system_id))
+        settings = dataclasses.replace(
+            settings, link=dataclasses.replace(settings.link, system_id=args.system_id, vehicle_system_id=args.system_id)
+        )
     if args.dds_domain is not None or args.dds_namespace is not None:  # px4-dds: PX4 SITL instance N is domain N, "px4_N"
         if settings.px4_dds is None:
             raise SystemExit(f"error: --dds-domain/--dds-namespace need a [px4_dds] table in {args.config}")
         if args.dds_domain is not None and not 0 <= args.dds_domain <= 232:
             raise SystemExit(f"error: --dds-domain = {args.dds_domain} (allowed: 0..232)")
-        dds = dataclasses.replace(settings.px4_dds, **{k: v for k, v in (("domain_id", args.dds_domain), ("namespace", args.dds_namespace)) if v is not None})
+        dds = dataclasses.replace(
+            settings.px4_dds,
+            **{k: v for k, v in (("domain_id", args.dds_domain), ("namespace", args.dds_namespace)) if v is not None},
+        )
         settings = dataclasses.replace(settings, px4_dds=dds)
     log = EventLog(args.log_format or settings.log.format)
 
@@ -262,20 +271,33 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser(
         "design", help="print the reduced-attitude loop's design: equilibrium, model, gains, eigenvalues, margins"
     )
-    sp.add_argument("--airframe", required=True, help="airframe TOML, e.g. failsafe:airframes/paper.toml (a shipped one) or a path")
-    sp.add_argument("--gains", default="failsafe:controllers/reduced_attitude.toml", help="reduced_attitude gains TOML (default: %(default)s)")
+    sp.add_argument(
+        "--airframe", required=True, help="airframe TOML, e.g. failsafe:airframes/paper.toml (a shipped one) or a path"
+    )
+    sp.add_argument(
+        "--gains", default="failsafe:controllers/reduced_attitude.toml", help="reduced_attitude gains TOML (default: %(default)s)"
+    )
     sp.add_argument("--failed-motor", type=int, default=2, help="the failed motor (1-based); default 2")
     sp.add_argument("--control-period", type=float, default=0.01, help="control period in s; default 0.01")
-    sp.add_argument("--loop-delay", type=float, default=0.02, help="loop delay to design for, in s; default 0.02 (failsafe:failsafe.toml)")
+    sp.add_argument(
+        "--loop-delay", type=float, default=0.02, help="loop delay to design for, in s; default 0.02 (failsafe:failsafe.toml)"
+    )
     sp.set_defaults(func=cmd_design)
     sp = sub.add_parser("run", help="run the failsafe daemon")
     sp.add_argument("--config", default="failsafe:failsafe.toml", help="daemon config TOML (default: the shipped %(default)s)")
     sp.add_argument("--connect", help="udpin://HOST:PORT (listen, default from the config) or udpout://HOST:PORT")
     sp.add_argument("--log-format", choices=("text", "json"), help="event log format (default from the config)")
     sp.add_argument("--lockstep", action="store_true", help="acknowledge every sample for the SITL's lockstep clock")
-    sp.add_argument("--autopilot", choices=("auto", "px4", "ardupilot", "px4-dds"),
-                    help="the autopilot adapter (overrides link.autopilot; auto: from the vehicle's first HEARTBEAT)")
-    sp.add_argument("--system-id", type=int, help="the vehicle's MAVLink system id, shared by the companion (overrides link.system_id and link.vehicle_system_id)")
+    sp.add_argument(
+        "--autopilot",
+        choices=("auto", "px4", "ardupilot", "px4-dds"),
+        help="the autopilot adapter (overrides link.autopilot; auto: from the vehicle's first HEARTBEAT)",
+    )
+    sp.add_argument(
+        "--system-id",
+        type=int,
+        help="the vehicle's MAVLink system id, shared by the companion (overrides link.system_id and link.vehicle_system_id)",
+    )
     sp.add_argument("--dds-domain", type=int, help="px4-dds: DDS domain (overrides px4_dds.domain_id)")
     sp.add_argument("--dds-namespace", help="px4-dds: PX4 topic namespace, e.g. px4_12 (overrides px4_dds.namespace)")
     sp.add_argument("--tlog", help="flight log path (default: a new file in the config's tlog_dir)")
@@ -341,4 +363,3 @@ def closed_pipe(prog: str) -> int:
         pass
     print(f"{prog}: output closed early (broken pipe), stopped", file=sys.stderr)
     return 141
-

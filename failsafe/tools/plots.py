@@ -51,7 +51,12 @@ def fig3_panels(record: FlightRecord) -> list[tuple[str, str, np.ndarray, str]]:
         ("attitude_error", f"(b) {record.controlled_angle_name} error", np.degrees(a["attitude_error_rad"]), "[deg]"),
         ("yaw_rate", "(c) Yaw rate", a["yaw_rate_rad_s"], "[rad/s]"),
         # unwrapped: a tumble through +-180 deg is one continuous curve, not a jump across the panel
-        ("uncontrolled_angle", f"(d) {record.uncontrolled_angle_name}", np.degrees(np.unwrap(a["uncontrolled_angle_rad"])), "[deg]"),
+        (
+            "uncontrolled_angle",
+            f"(d) {record.uncontrolled_angle_name}",
+            np.degrees(np.unwrap(a["uncontrolled_angle_rad"])),
+            "[deg]",
+        ),
     ]
 
 

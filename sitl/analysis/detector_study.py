@@ -56,8 +56,18 @@ class Flight:
 class Harness:
     """One vehicle flown by the healthy-quad controller with the detector listening."""
 
-    def __init__(self, model: Airframe, gains: AutopilotConfig, settings: ModelDetectionSettings, flight: Flight, seed: int,
-                 pos_ned_m=(0.0, 0.0, -20.0), vel_ned_m_s=(0.0, 0.0, 0.0), euler_deg=(0.0, 0.0, 0.0), omega_frd_rad_s=(0.0, 0.0, 0.0)):
+    def __init__(
+        self,
+        model: Airframe,
+        gains: AutopilotConfig,
+        settings: ModelDetectionSettings,
+        flight: Flight,
+        seed: int,
+        pos_ned_m=(0.0, 0.0, -20.0),
+        vel_ned_m_s=(0.0, 0.0, 0.0),
+        euler_deg=(0.0, 0.0, 0.0),
+        omega_frd_rad_s=(0.0, 0.0, 0.0),
+    ):
         self.model = model
         self.flight = flight
         changes = {
@@ -74,7 +84,13 @@ class Harness:
         self.idle = gains.idle_speed_fraction
         wq = model.hover_motor_speed_quad_rad_s
         q0 = quat_from_euler(*(math.radians(a) for a in euler_deg))
-        s0 = State(np.array(pos_ned_m, float), np.array(vel_ned_m_s, float), np.array(q0, float), np.array(omega_frd_rad_s, float), np.full(4, wq))
+        s0 = State(
+            np.array(pos_ned_m, float),
+            np.array(vel_ned_m_s, float),
+            np.array(q0, float),
+            np.array(omega_frd_rad_s, float),
+            np.full(4, wq),
+        )
         self.env = Environment(wind_ned_m_s=tuple(flight.wind_ned_m_s), linear_drag_n_s_m=LINEAR_DRAG_N_S_M)
         self.plant = Plant(self.plant_af, s0, env=self.env, dt_s=PHYSICS_DT_S)
         # the harness stamps each command when it takes effect (as PX4 does), not as the SITL does
@@ -136,16 +152,31 @@ class Harness:
         if not lost_imu:
             self.detections += self.detector.on_imu(t_imu, self._f32(gyro), self._f32(sf))
         # the autopilot's next command (from the truth state: the estimator is not what is tested)
-        meas = Measurement(t, tuple(float(v) for v in x[X_POS : X_POS + 3]), tuple(float(v) for v in x[X_VEL : X_VEL + 3]),
-                           tuple(float(v) for v in x[X_QUAT : X_QUAT + 4]), tuple(float(v) for v in x[X_OMEGA : X_OMEGA + 3]))
+        meas = Measurement(
+            t,
+            tuple(float(v) for v in x[X_POS : X_POS + 3]),
+            tuple(float(v) for v in x[X_VEL : X_VEL + 3]),
+            tuple(float(v) for v in x[X_QUAT : X_QUAT + 4]),
+            tuple(float(v) for v in x[X_OMEGA : X_OMEGA + 3]),
+        )
         cmd, _ = self.ctrl.update(meas, pos_sp, vel_ff, yaw_sp)
         self.cmd = tuple(min(max(c, self.idle), 1.0) for c in cmd)
         if not lost_out:
             self.detector.on_outputs(t, self._f32(self.cmd))
 
 
-def failure_case(model, gains, settings, flight: Flight, seed: int, motor: int, kind: str = "motor_off",
-                 vel_ned_m_s=(0.0, 0.0, 0.0), warmup_s: float = 1.0, window_s: float = 0.3) -> dict:
+def failure_case(
+    model,
+    gains,
+    settings,
+    flight: Flight,
+    seed: int,
+    motor: int,
+    kind: str = "motor_off",
+    vel_ned_m_s=(0.0, 0.0, 0.0),
+    warmup_s: float = 1.0,
+    window_s: float = 0.3,
+) -> dict:
     """Fly ``warmup_s`` healthy (at ``vel_ned_m_s``), fail ``motor``; the detection latency and motor."""
     h = Harness(model, gains, settings, flight, seed, vel_ned_m_s=vel_ned_m_s)
     p0 = np.array((0.0, 0.0, -20.0))
@@ -164,8 +195,14 @@ def failure_case(model, gains, settings, flight: Flight, seed: int, motor: int, 
     if not h.detections:
         return {"detected": False, "motor": None, "latency_s": math.nan, "false_alarms": len(false_alarms)}
     d = h.detections[0]
-    return {"detected": True, "motor": d.motor, "right": d.motor == motor, "latency_s": d.time_s - h.failed[2],
-            "false_alarms": len(false_alarms), "evidence": d.evidence}
+    return {
+        "detected": True,
+        "motor": d.motor,
+        "right": d.motor == motor,
+        "latency_s": d.time_s - h.failed[2],
+        "false_alarms": len(false_alarms),
+        "evidence": d.evidence,
+    }
 
 
 def healthy_flight(model, gains, settings, flight: Flight, seed: int, duration_s: float = 600.0, leg_m=(20.0, 50.0)) -> dict:
@@ -198,6 +235,13 @@ def healthy_flight(model, gains, settings, flight: Flight, seed: int, duration_s
         if st.judged:
             max_lost = max(max_lost, max(st.lost_fraction))
             max_cusum = max(max_cusum, max(st.cusum_s))
-    return {"false_alarms": len(h.detections), "legs": legs, "full_speed_legs": int(full_speed_legs), "peak_speed_m_s": peak_speed,
-            "sim_time_s": duration_s, "detections": [(d.motor, round(d.time_s, 3)) for d in h.detections], "max_lost_thrust_fraction": max_lost,
-            "max_cusum_s": max_cusum}
+    return {
+        "false_alarms": len(h.detections),
+        "legs": legs,
+        "full_speed_legs": int(full_speed_legs),
+        "peak_speed_m_s": peak_speed,
+        "sim_time_s": duration_s,
+        "detections": [(d.motor, round(d.time_s, 3)) for d in h.detections],
+        "max_lost_thrust_fraction": max_lost,
+        "max_cusum_s": max_cusum,
+    }

@@ -59,10 +59,14 @@ from failsafe.model.specs import from_dict
 from sitl.model.config import load_sitl_config
 
 SCENARIO_DIR = data_file("sitl", "scenarios")
-ENGAGEMENT_S = 0.01  # detection to the first birotor override: one 10 ms override period; assumed (bench/daemon.py: < 1 ms processing)
+ENGAGEMENT_S = (
+    0.01  # detection to the first birotor override: one 10 ms override period; assumed (bench/daemon.py: < 1 ms processing)
+)
 DETECTION_WINDOW_S = 0.5  # the model detector gets this long; undetected: the reaction delay is this window
 CONTROL_PERIOD_S = 0.01
-LOCKSTEP_MAX_LINK_S = 0.002  # a link with at most this delay + jitter and no loss is flown in lockstep; chosen (test_relay flies 1 ms in lockstep)
+LOCKSTEP_MAX_LINK_S = (
+    0.002  # a link with at most this delay + jitter and no loss is flown in lockstep; chosen (test_relay flies 1 ms in lockstep)
+)
 LOOPBACK_TIMEOUT_S = 300.0  # s wall per loopback case; the longest offline runs fly about 70 s of sim time
 FRAMES = {"+": "paper", "x": "paper_x"}
 
@@ -148,10 +152,26 @@ def detection_latency(c: dict) -> tuple[float, str]:
     af = frames[c["frame"]]
     tau = c["motor_time_constant_s"]
     af = dataclasses.replace(af, motor_time_constant_up_s=tau, motor_time_constant_down_s=tau)
-    fl = Flight(imu_hz=c["imu_hz"], wind_ned_m_s=tuple(c["wind_ned_m_s"]), gust_sd_m_s=c["gust_sd_m_s"], mass_scale=c["mass_scale"],
-                inertia_scale=float(np.mean(c["inertia_scale"])), loss_fraction=c["link_loss"])
-    r = failure_case(af, gains, settings.detection.model, fl, c["detector_seed"], c["failed_motor"], c["failure_kind"],
-                     vel_ned_m_s=tuple(c["vel_ned_m_s"]), warmup_s=0.5, window_s=DETECTION_WINDOW_S)
+    fl = Flight(
+        imu_hz=c["imu_hz"],
+        wind_ned_m_s=tuple(c["wind_ned_m_s"]),
+        gust_sd_m_s=c["gust_sd_m_s"],
+        mass_scale=c["mass_scale"],
+        inertia_scale=float(np.mean(c["inertia_scale"])),
+        loss_fraction=c["link_loss"],
+    )
+    r = failure_case(
+        af,
+        gains,
+        settings.detection.model,
+        fl,
+        c["detector_seed"],
+        c["failed_motor"],
+        c["failure_kind"],
+        vel_ned_m_s=tuple(c["vel_ned_m_s"]),
+        warmup_s=0.5,
+        window_s=DETECTION_WINDOW_S,
+    )
     model = r["latency_s"] if r["detected"] and r["right"] else math.inf
     esc = _esc_latency_s(c, settings.detection)
     if min(model, esc) == math.inf:
@@ -202,7 +222,12 @@ def scenario_dict(c: dict, seed: int, reaction_delay_s: float, base: Path = SCEN
             "command_jitter_s": round(c["link_jitter_s"], 3),
             "loss_fraction": c["link_loss"],
         },
-        "wind": {"wind_ned_m_s": c["wind_ned_m_s"], "linear_drag_n_s_m": 0.25, "gust_sd_m_s": c["gust_sd_m_s"], "gust_time_constant_s": 2.0},
+        "wind": {
+            "wind_ned_m_s": c["wind_ned_m_s"],
+            "linear_drag_n_s_m": 0.25,
+            "gust_sd_m_s": c["gust_sd_m_s"],
+            "gust_time_constant_s": 2.0,
+        },
         "touchdown": {"ground_down_m": 0.0, "descent_speed_m_s": 0.3},
     }
 
@@ -232,8 +257,15 @@ def run_case(seed: int, index: int) -> dict:
     try:
         report, _ = run_offline(build_scenario(data))
     except Exception as exc:  # noqa: BLE001 - a case the runner cannot fly is a failed case, reported, not a lost campaign
-        row.update(outcome="error", error=f"{type(exc).__name__}: {exc}", survived=False, touchdown_speed_m_s=math.nan,
-                   touchdown_position_error_m=math.nan, altitude_lost_m=math.nan, sim_time_s=0.0)
+        row.update(
+            outcome="error",
+            error=f"{type(exc).__name__}: {exc}",
+            survived=False,
+            touchdown_speed_m_s=math.nan,
+            touchdown_position_error_m=math.nan,
+            altitude_lost_m=math.nan,
+            sim_time_s=0.0,
+        )
         return {"row": row, "scenario": data}
     row.update(
         outcome=report["outcome"],
@@ -298,7 +330,11 @@ def loopback_scenario_dict(c: dict, seed: int, base: Path) -> dict:
     # the offline link model goes onto the relay; loopback has the SITL's own latencies besides
     data["actuation"] = {k: v for k, v in data["actuation"].items() if k.startswith("motor_time_constant")}
     wind = data.pop("wind")
-    esc = {"telemetry": "none"} if c["esc_rate_hz"] <= 0.0 else {"telemetry": "dshot", "telemetry_latency_s": round(c["esc_latency_s"], 4)}
+    esc = (
+        {"telemetry": "none"}
+        if c["esc_rate_hz"] <= 0.0
+        else {"telemetry": "dshot", "telemetry_latency_s": round(c["esc_latency_s"], 4)}
+    )
     # ACTUATOR_OUTPUT_STATUS already at the 100 Hz the daemon asks for when it finds the vehicle
     # (failsafe/daemon/service.py): in a flight it asked long before the failure; an in-air start with
     # the motor failed at t = 0 would otherwise leave the model detector waiting for the request
@@ -483,8 +519,16 @@ def _dist(values) -> dict:
     if v.size == 0:
         return {"n": 0}
     q = np.percentile(v, [5, 25, 50, 75, 95])
-    return {"n": int(v.size), "mean": float(v.mean()), "p5": float(q[0]), "p25": float(q[1]), "median": float(q[2]),
-            "p75": float(q[3]), "p95": float(q[4]), "max": float(v.max())}
+    return {
+        "n": int(v.size),
+        "mean": float(v.mean()),
+        "p5": float(q[0]),
+        "p25": float(q[1]),
+        "median": float(q[2]),
+        "p75": float(q[3]),
+        "p95": float(q[4]),
+        "max": float(v.max()),
+    }
 
 
 def cost(rows: list[dict], table: dict) -> list[dict]:
@@ -494,8 +538,15 @@ def cost(rows: list[dict], table: dict) -> list[dict]:
     for name, cells in table.items():
         for label, cell in cells.items():
             if cell["runs"]:
-                ranked.append({"factor": name, "bin": label, "runs": cell["runs"], "rate": cell["rate"],
-                               "excess_crashes": round((overall - cell["rate"]) * cell["runs"], 2)})
+                ranked.append(
+                    {
+                        "factor": name,
+                        "bin": label,
+                        "runs": cell["runs"],
+                        "rate": cell["rate"],
+                        "excess_crashes": round((overall - cell["rate"]) * cell["runs"], 2),
+                    }
+                )
     ranked.sort(key=lambda r: (-r["excess_crashes"], r["factor"], r["bin"]))
     return ranked[:15]
 
@@ -536,8 +587,10 @@ def write_failed(results: list[dict], out_dir: Path) -> list[str]:
             continue
         p = out_dir / f"{data['name']}.toml"
         r_ = r["row"]
-        head = (f"# sitl montecarlo failed case: outcome {r_['outcome']}, detection {r_['detection_source']} "
-                f"{r_['detection_latency_s'] * 1000:.1f} ms; replay: sitl scenario {p.name} --offline\n")
+        head = (
+            f"# sitl montecarlo failed case: outcome {r_['outcome']}, detection {r_['detection_source']} "
+            f"{r_['detection_latency_s'] * 1000:.1f} ms; replay: sitl scenario {p.name} --offline\n"
+        )
         p.write_text(head + tomli_w.dumps(data))
         paths.append(str(p))
     return paths
@@ -553,9 +606,15 @@ def plots(rows: list[dict], out_dir: Path) -> list[str]:
     table = by_factor(rows)
     paths = []
     fig, axes = plt.subplots(1, 4, figsize=(18, 4))
-    for ax, (name, label) in zip(axes, [("altitude_m", "altitude at failure (m)"), ("reaction_delay_s", "reaction delay (s)"),
-                                        ("link_delay_s", "link one-way delay (s)"),
-                                        ("motor_time_constant_s", "motor time constant (s)")]):
+    for ax, (name, label) in zip(
+        axes,
+        [
+            ("altitude_m", "altitude at failure (m)"),
+            ("reaction_delay_s", "reaction delay (s)"),
+            ("link_delay_s", "link one-way delay (s)"),
+            ("motor_time_constant_s", "motor time constant (s)"),
+        ],
+    ):
         cells = table[name]
         labels = list(cells)
         rate = [cells[k]["rate"] for k in labels]
@@ -578,7 +637,9 @@ def plots(rows: list[dict], out_dir: Path) -> list[str]:
     y = [r["altitude_m"] for r in rows]
     ok = [r["survived"] for r in rows]
     ax.scatter([a for a, s in zip(x, ok) if s], [b for b, s in zip(y, ok) if s], s=8, c="tab:green", label="landed")
-    ax.scatter([a for a, s in zip(x, ok) if not s], [b for b, s in zip(y, ok) if not s], s=14, c="tab:red", marker="x", label="lost")
+    ax.scatter(
+        [a for a, s in zip(x, ok) if not s], [b for b, s in zip(y, ok) if not s], s=14, c="tab:red", marker="x", label="lost"
+    )
     ax.set_xlabel("reaction delay + motor time constant (s)")
     ax.set_ylabel("altitude at failure (m)")
     ax.legend()
@@ -591,8 +652,16 @@ def plots(rows: list[dict], out_dir: Path) -> list[str]:
     return paths
 
 
-def main_montecarlo(runs: int, seed: int, jobs: int | None, dask_address: str | None, report_path: Path, plots_dir: Path | None,
-                    progress: bool = True, loopback: int = 0) -> dict:
+def main_montecarlo(
+    runs: int,
+    seed: int,
+    jobs: int | None,
+    dask_address: str | None,
+    report_path: Path,
+    plots_dir: Path | None,
+    progress: bool = True,
+    loopback: int = 0,
+) -> dict:
     indices = loopback_indices(runs, loopback)
     results = campaign(runs, seed, jobs, dask_address, progress)
     failed_dir = report_path.parent / f"{report_path.stem}_failed"

@@ -1,2 +1,1 @@
-"""Our physics as the simulator of real firmware: ArduPilot SITL's JSON backend and PX4's HIL simulator.
-"""
+"""Our physics as the simulator of real firmware: ArduPilot SITL's JSON backend and PX4's HIL simulator."""

@@ -177,7 +177,9 @@ class Px4Physics(JsonPhysics):
 
     def set_wind(self, wind_ned_m_s, gust_sd_m_s: float) -> None:
         """Change the constant wind (m/s, NED) and the gusts' standard deviation (m/s) from now on."""
-        if len(wind_ned_m_s) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 30.0 for v in wind_ned_m_s):
+        if len(wind_ned_m_s) != 3 or not all(
+            isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 30.0 for v in wind_ned_m_s
+        ):
             raise ValueError(f"wind_ned_m_s = {wind_ned_m_s!r} (allowed: 3 numbers, each -30..30 m/s)")
         if not (isinstance(gust_sd_m_s, (int, float)) and 0.0 <= gust_sd_m_s <= 10.0):
             raise ValueError(f"gust_sd_m_s = {gust_sd_m_s!r} (allowed: 0..10 m/s)")
@@ -249,19 +251,43 @@ class Px4Physics(JsonPhysics):
             cog = int(round(math.degrees(math.atan2(vn[1], vn[0])) % 360.0 * 100)) % 36000 if ground > 0.2 else 65535
             out.append(
                 mavlink2.MAVLink_hil_gps_message(
-                    self.time_usec, 3, int(round(glat * 1e7)), int(round(glon * 1e7)), int(round(galt * 1000)),
-                    int(sens.gps_eph_m * 100), int(sens.gps_epv_m * 100), min(65534, int(round(ground * 100))),
-                    _i16(vn[0] * 100), _i16(vn[1] * 100), _i16(vn[2] * 100), cog, 12, 0, 0,
+                    self.time_usec,
+                    3,
+                    int(round(glat * 1e7)),
+                    int(round(glon * 1e7)),
+                    int(round(galt * 1000)),
+                    int(sens.gps_eph_m * 100),
+                    int(sens.gps_epv_m * 100),
+                    min(65534, int(round(ground * 100))),
+                    _i16(vn[0] * 100),
+                    _i16(vn[1] * 100),
+                    _i16(vn[2] * 100),
+                    cog,
+                    12,
+                    0,
+                    0,
                 )  # fmt: skip
             )
         if rates.state_rate_hz and n % (rates.sensor_rate_hz // rates.state_rate_hz) == 0:
             mg = 1000.0 / self.af.gravity_m_s2
             out.append(
                 mavlink2.MAVLink_hil_state_quaternion_message(
-                    self.time_usec, list(q), float(x[X_OMEGA]), float(x[X_OMEGA + 1]), float(x[X_OMEGA + 2]),
-                    int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                    _i16(x[X_VEL] * 100), _i16(x[X_VEL + 1] * 100), _i16(x[X_VEL + 2] * 100),
-                    0, 0, _i16(a[0] * mg), _i16(a[1] * mg), _i16(a[2] * mg),
+                    self.time_usec,
+                    list(q),
+                    float(x[X_OMEGA]),
+                    float(x[X_OMEGA + 1]),
+                    float(x[X_OMEGA + 2]),
+                    int(round(lat * 1e7)),
+                    int(round(lon * 1e7)),
+                    int(round(alt * 1000)),
+                    _i16(x[X_VEL] * 100),
+                    _i16(x[X_VEL + 1] * 100),
+                    _i16(x[X_VEL + 2] * 100),
+                    0,
+                    0,
+                    _i16(a[0] * mg),
+                    _i16(a[1] * mg),
+                    _i16(a[2] * mg),
                 )  # fmt: skip
             )
         return out
@@ -574,7 +600,9 @@ def add_cli(sub) -> None:
     p.add_argument("--bind", help="host to listen on (default: the config's, 127.0.0.1)")
     p.add_argument("--control", metavar="HOST:PORT", help="UDP JSON control/status port (status, motor failure, controls log)")
     p.add_argument("--seed", type=int, help="noise/gust seed instead of the SITL config's")
-    p.add_argument("--fail-motor", type=int, action="append", metavar="N", help="airframe motor N is off in the physics from the start")
+    p.add_argument(
+        "--fail-motor", type=int, action="append", metavar="N", help="airframe motor N is off in the physics from the start"
+    )
     p.add_argument("--fail-at", metavar="MOTOR@SIM_S", help="turn airframe motor MOTOR off in the physics at sim time SIM_S")
     p.add_argument("--duration", type=float, help="stop after this many seconds of sim time")
     p.add_argument("--report", help="write the final status (JSON) here on exit")

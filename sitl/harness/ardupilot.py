@@ -585,7 +585,9 @@ class Daemon:
                     raise ArduPilotError(f"failsafe run exited ({self.proc.returncode}) before '{name}'")
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise ArduPilotError(f"no daemon event '{name}' within {timeout_s:g} s; last {[e.get('event') for _, e in self.events[-8:]]}")
+                    raise ArduPilotError(
+                        f"no daemon event '{name}' within {timeout_s:g} s; last {[e.get('event') for _, e in self.events[-8:]]}"
+                    )
                 self._cond.wait(min(left, 0.2))
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
@@ -631,8 +633,17 @@ def rest_tilt_deg(status: dict) -> float:
 
 
 def fly_failure(
-    sitl: ArduPilotSitl, gcs: Gcs, motor: int, *, alt_m: float = 5.0, hover_s: float = 3.0, via: str = "backend",
-    config: Path = DAEMON_CONFIG, log=print, name: str | None = None, kill_after_s: float | None = None,
+    sitl: ArduPilotSitl,
+    gcs: Gcs,
+    motor: int,
+    *,
+    alt_m: float = 5.0,
+    hover_s: float = 3.0,
+    via: str = "backend",
+    config: Path = DAEMON_CONFIG,
+    log=print,
+    name: str | None = None,
+    kill_after_s: float | None = None,
 ) -> dict:
     """One acceptance flight: the daemon (ArduPilot adapter) monitors; GUIDED takeoff to ``alt_m``;
     ``motor`` fails (``via`` "backend": the physics' side, at a known sim time; "param": ArduPilot's
@@ -693,7 +704,9 @@ def fly_failure(
         det_sim = _sim_at(rows, t_det_mono)
         out["detected_motor"] = det["motor"]
         out["detection_source"] = det.get("source")
-        out["detection_latency_ms"] = None if det_sim is None or out["failure_sim_s"] is None else (det_sim - out["failure_sim_s"]) * 1e3
+        out["detection_latency_ms"] = (
+            None if det_sim is None or out["failure_sim_s"] is None else (det_sim - out["failure_sim_s"]) * 1e3
+        )
         out["detection_latency_wall_ms"] = (t_det_mono - t_fail_mono) * 1e-6
         out["engagement_latency_ms"] = None if engage is None else (engage[0] - t_det_mono) * 1e-6
         out["engagement_latency_sim_ms"] = None if engage is None or det_sim is None else (engage[2] - det_sim) * 1e3
@@ -710,10 +723,15 @@ def fly_failure(
             back = next((row for row in rows if row[3][b_opposite - 1] >= 1100), None)
             out["release_after_kill_ms"] = None if back is None else (back[0] - t_kill) * 1e-6
             out["release_after_kill_sim_ms"] = None if back is None else (back[2] - rows[0][2]) * 1e3
-            log(f"daemon killed at {out['killed_at_height_m']:.2f} m; ArduPilot's outputs back after {out['release_after_kill_ms']} ms")
+            log(
+                f"daemon killed at {out['killed_at_height_m']:.2f} m; ArduPilot's outputs back after {out['release_after_kill_ms']} ms"
+            )
             # what ArduPilot does with the vehicle then (its mode is still GUIDED; one rotor is dead)
             after = sim_wait(sitl, 8.0)
-            tilts = [math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2))))) for q in (r["quat_wxyz"] for r in after)]
+            tilts = [
+                math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2)))))
+                for q in (r["quat_wxyz"] for r in after)
+            ]
             out["after_kill_max_tilt_deg"] = max(tilts)
             out["after_kill_min_height_m"] = min(home_down - r["pos_ned_m"][2] for r in after)
             out["after_kill_max_yaw_rate_rad_s"] = max(abs(r["omega_frd_rad_s"][2]) for r in after)
@@ -726,7 +744,9 @@ def fly_failure(
         deadline = time.monotonic() + 60.0
         while len(sitl.truth()["touchdowns"]) <= n_td:
             if time.monotonic() > deadline:
-                raise ArduPilotError(f"no touchdown within 60 s of the failure; daemon {[e.get('event') for _, e in daemon.events[-10:]]}")
+                raise ArduPilotError(
+                    f"no touchdown within 60 s of the failure; daemon {[e.get('event') for _, e in daemon.events[-10:]]}"
+                )
             time.sleep(0.05)
         td = sitl.truth()["touchdowns"][n_td]
         out["touchdown_speed_m_s"] = abs(td["vertical_speed_m_s"])
@@ -886,13 +906,22 @@ def add_cli(sub) -> None:
     p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of sitl/data/sitl.toml")
     p.add_argument("--report", help="write the figures (JSON) here")
     p.set_defaults(func=cmd_ardupilot_fly)
-    p = sub.add_parser("ardupilot-failsafe", help="real ArduCopter SITL + our daemon (ArduPilot adapter): 5 m hover, a motor fails, the daemon lands it")
+    p = sub.add_parser(
+        "ardupilot-failsafe",
+        help="real ArduCopter SITL + our daemon (ArduPilot adapter): 5 m hover, a motor fails, the daemon lands it",
+    )
     p.add_argument("--binary", help="arducopter SITL binary (default: $ARDUPILOT_SITL or ../shared/ardupilot/bin/arducopter)")
     p.add_argument("--motor", type=int, action="append", help="motor to fail (1-4; repeat for several; default all four)")
     p.add_argument("--runs", type=int, default=1, help="flights per motor on the one booted instance (the spread)")
-    p.add_argument("--via", choices=("backend", "param"), default="backend",
-                   help="backend: the physics stops the rotor at a known sim time; param: ArduPilot's SIM_ENGINE_MUL/SIM_ENGINE_FAIL")
-    p.add_argument("--work-dir", help="ArduPilot's working directory, with the daemon logs and tlogs (default: a temporary folder)")
+    p.add_argument(
+        "--via",
+        choices=("backend", "param"),
+        default="backend",
+        help="backend: the physics stops the rotor at a known sim time; param: ArduPilot's SIM_ENGINE_MUL/SIM_ENGINE_FAIL",
+    )
+    p.add_argument(
+        "--work-dir", help="ArduPilot's working directory, with the daemon logs and tlogs (default: a temporary folder)"
+    )
     p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of sitl/data/sitl.toml")
     p.add_argument("--report", help="write every run and the spread (JSON) here")
     p.set_defaults(func=cmd_ardupilot_failsafe)

@@ -190,7 +190,10 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     )
     wind = sc.wind
     env = Environment(
-        wind_ned_m_s=tuple(wind.wind_ned_m_s), linear_drag_n_s_m=wind.linear_drag_n_s_m, ground=True, ground_down_m=sc.touchdown.ground_down_m
+        wind_ned_m_s=tuple(wind.wind_ned_m_s),
+        linear_drag_n_s_m=wind.linear_drag_n_s_m,
+        ground=True,
+        ground_down_m=sc.touchdown.ground_down_m,
     )
     if st.reaction_delay_s > 0.0 and coasting:
         state0.motor_speed_rad_s[sc.failed_motor - 1] = model.hover_motor_speed_quad_rad_s
@@ -260,7 +263,9 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
             if not via_link:
                 cmd = tuple(motors0)
                 if autopilot is not None:
-                    fractions = autopilot.update(Measurement(t, meas.pos_ned_m, meas.vel_ned_m_s, meas.quat_wxyz, meas.omega_frd_rad_s), False)
+                    fractions = autopilot.update(
+                        Measurement(t, meas.pos_ned_m, meas.vel_ned_m_s, meas.quat_wxyz, meas.omega_frd_rad_s), False
+                    )
                     cmd = tuple(f * model.motor_speed_max_rad_s for f in fractions)
                     cmd = tuple(0.0 if i == sc.failed_motor - 1 else c for i, c in enumerate(cmd))
                 out = None

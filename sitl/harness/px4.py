@@ -280,7 +280,11 @@ def cmd_px4_run(args) -> int:
         print(
             f"px4-run: PX4 v1.16 instance {px.instance} on our physics; MAVLink (MAVSDK) {px.mavlink_url}; "
             f"simulator control udp 127.0.0.1:{px.control_port}"
-            + (f"; DDS domain {px.dds_domain}, topics rt/px4_{px.instance}/fmu/..., agent udp {px.agent_port}" if px.agent else "")
+            + (
+                f"; DDS domain {px.dds_domain}, topics rt/px4_{px.instance}/fmu/..., agent udp {px.agent_port}"
+                if px.agent
+                else ""
+            )
             + f"; logs in {px.work_dir}",
             flush=True,
         )
@@ -306,7 +310,12 @@ def add_cli(sub) -> None:
     p.add_argument("--px4-dir", help="PX4 SITL folder (default: $PX4_SITL_DIR or ../shared/px4)")
     p.add_argument("--instance", type=int, help="PX4 instance N (default: the first free from 12)")
     p.add_argument("--agent", action="store_true", help="also start the Micro XRCE-DDS agent (DDS domain = N)")
-    p.add_argument("--sim-arg", action="append", metavar="ARG", help="extra argument for sitl px4-sim (repeatable), e.g. --sim-arg=--fail-at=1@60")
+    p.add_argument(
+        "--sim-arg",
+        action="append",
+        metavar="ARG",
+        help="extra argument for sitl px4-sim (repeatable), e.g. --sim-arg=--fail-at=1@60",
+    )
     p.add_argument("--work-dir", help="keep the rootfs and logs here (default: a temporary folder, removed at exit)")
     p.set_defaults(func=cmd_px4_run)
 
@@ -472,7 +481,9 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         deadline = time.monotonic() + 60.0
         while len(px4.sim_request({"cmd": "status"})["touchdowns"]) <= n_td:
             if time.monotonic() > deadline:
-                raise Px4Error(f"no touchdown within 60 s of the failure; daemon {[e.get('event') for _, e in daemon.events[-10:]]}")
+                raise Px4Error(
+                    f"no touchdown within 60 s of the failure; daemon {[e.get('event') for _, e in daemon.events[-10:]]}"
+                )
             time.sleep(0.05)
         td = px4.sim_request({"cmd": "status"})["touchdowns"][n_td]
         # PX4's outputs carrying the daemon's command (both stopped motors at 0) from the detection to the

@@ -224,7 +224,13 @@ async def serve(relay: Relay, stop: asyncio.Event, ready=None) -> None:
 
 
 def relay_main(
-    listen, target, forward: Impairment, back: Impairment, seed: int, blackout_s: float, stats_path: str | None,
+    listen,
+    target,
+    forward: Impairment,
+    back: Impairment,
+    seed: int,
+    blackout_s: float,
+    stats_path: str | None,
     blackout_directions: tuple[str, ...] = DIRECTIONS,
 ) -> int:
     """``sitl relay``: run until SIGTERM/SIGINT; SIGUSR1 starts a blackout of ``blackout_s`` (``blackout_directions``)."""
@@ -241,7 +247,9 @@ def relay_main(
 
         def on_usr1() -> None:
             relay.blackout(blackout_s, blackout_directions)
-            print(json.dumps({"event": "blackout", "duration_s": blackout_s, "directions": list(blackout_directions)}), flush=True)
+            print(
+                json.dumps({"event": "blackout", "duration_s": blackout_s, "directions": list(blackout_directions)}), flush=True
+            )
 
         loop.add_signal_handler(signal.SIGUSR1, on_usr1)
 

@@ -1,2 +1,1 @@
-"""The simulated world: model-(1) physics, ground contact and touchdown, and the SITL's configuration.
-"""
+"""The simulated world: model-(1) physics, ground contact and touchdown, and the SITL's configuration."""

@@ -1,2 +1,1 @@
-"""The SITL vehicle (`sitl run`): its pure core, its healthy-quad autopilot and its MAVLink server.
-"""
+"""The SITL vehicle (`sitl run`): its pure core, its healthy-quad autopilot and its MAVLink server."""

@@ -50,7 +50,9 @@ SYSTEM_ID = 1
 COMPONENT_ID = 1
 MAX_DATAGRAMS_PER_POLL = 256  # per socket; a flood cannot starve the physics ticks
 FROZEN_REPUBLISH_S = 0.1  # wall s, telemetry period while an in-air start waits for a companion
-FROZEN_MAX_WAIT_S = 10.0  # wall s, a real-time in-air start waits this long after the companion's first HEARTBEAT for its first override
+FROZEN_MAX_WAIT_S = (
+    10.0  # wall s, a real-time in-air start waits this long after the companion's first HEARTBEAT for its first override
+)
 HEARTBEAT_BACKSTOP_S = 1.5  # wall s, a HEARTBEAT at least this often even when sim time stalls
 PEER_TIMEOUT_S = 5.0  # wall s, a peer that sent nothing for this long gets no more telemetry
 MAX_PEERS = 8  # peers served per link, besides the configured remote
