@@ -60,7 +60,7 @@ def impaired_run(link: LinkSpec, out: Path, tau_s: float | None = None) -> dict:
     sc = with_tau(with_link(load_scenario(SCENARIO), link), tau_s)
     report, _ = run_loopback(sc, out, lockstep=False, progress=lambda *a: None)
     evs = events(out)
-    conf = first(evs, "offboard_confirmed")
+    conf = first(evs, "control_confirmed")
     return {
         "outcome": report["outcome"],
         # sim time from the failure: detected, and the first override the vehicle applied (the reaction)

@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 from failsafe.control import design as D
 from failsafe.control.controllers import VehicleState, load_gains, make_controller
-from failsafe.control.planner import Sample
+from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import load_airframe
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import ActuationSpec, load_scenario
@@ -154,7 +154,7 @@ def test_thrust_never_rises_with_a_downward_demand(paper_x_airframe, q, omega, e
     thrusts = []
     for acc_down in (0.0, extra_down_m_s2):
         c = make_controller("reduced_attitude", paper_x_airframe, 2, GAINS, 0.01, 0.02)
-        out = c.update(0.0, state, Sample(0.0, sp[0], sp[1], (0.0, 0.0, acc_down)))
+        out = c.update(0.0, state, Setpoint(0.0, sp[0], sp[1], (0.0, 0.0, acc_down)))
         assert all(math.isfinite(w) and 0.0 <= w <= paper_x_airframe.motor_speed_max_rad_s for w in out.motor_speed_cmd_rad_s)
         thrusts.append(out.thrust_cmd_n)
     assert thrusts[1] <= thrusts[0] + 1e-9
@@ -168,7 +168,7 @@ def test_no_runaway_climb_above_the_plan(paper_airframe):
     for above_m in (0.4, 1.0, 2.0, 4.0):
         c = make_controller("reduced_attitude", paper_airframe, 2, GAINS, 0.01)
         state = VehicleState((0.0, 0.0, -5.0 - above_m), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 7.47))
-        ratios.append(c.update(0.0, state, Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0))).thrust_cmd_n / weight)
+        ratios.append(c.update(0.0, state, Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0))).thrust_cmd_n / weight)
     assert all(b <= a for a, b in zip(ratios, ratios[1:]))
     assert ratios[-1] <= 0.31  # the floor: 30 % of the weight keeps the rotors spinning the vehicle up
 

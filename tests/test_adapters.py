@@ -13,14 +13,13 @@ import pytest
 import tomli_w
 
 from failsafe.adapters import make_adapter, name_for_heartbeat
-from failsafe.adapters.ardupilot import ARDUCOPTER_MODE_BASE, ArduPilotAdapter
+from failsafe.adapters.ardupilot import ArduPilotAdapter
 from failsafe.adapters.px4_mavlink import Px4MavlinkAdapter
-from failsafe.core.machine import COMPANION_MODE
+from failsafe.core.messages import ActuatorOutputs, EscStatus, Imu, Status, Text
 from failsafe.core.settings import load_settings
-from failsafe.core.telemetry import ActuatorOutputs, EscStatus
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
-from failsafe.mavlink.codec import Codec, Imu, Status, Text
+from failsafe.mavlink.codec import Codec
 from failsafe.model.specs import ConfigError
 
 from .conftest import FAILSAFE_DATA
@@ -68,18 +67,18 @@ def test_autopilot_key_is_strict(tmp_path):
     assert SETTINGS.link.autopilot == "auto" and AP_SETTINGS.link.autopilot == "ardupilot"
 
 
-def test_ardupilot_heartbeat_and_the_scripts_texts_give_the_generic_mode():
+def test_ardupilot_heartbeat_and_the_scripts_texts_say_whether_the_companion_flies():
     ap = ArduPilotAdapter(AP_SETTINGS)
     armed = d.MAV_MODE_FLAG_SAFETY_ARMED | d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    # ArduCopter RTL is custom_mode 6, PX4's OFFBOARD number: it must never read as the companion's mode
+    # ArduCopter RTL is custom_mode 6, PX4's OFFBOARD number: it must never read as the companion flying
     (st,) = ap.decode(wire(d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA, armed, 6, 4, 3)))
-    assert st == Status(True, ARDUCOPTER_MODE_BASE + 6, d.MAV_AUTOPILOT_ARDUPILOTMEGA) and st.main_mode != COMPANION_MODE
+    assert st == Status(True, False, 6, d.MAV_AUTOPILOT_ARDUPILOTMEGA)
     text, st = ap.decode(wire(d.MAVLink_statustext_message(2, b"BRF: engaged by 1/191, checks off", 0, 0)))
-    assert isinstance(text, Text) and st == Status(True, COMPANION_MODE, d.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    assert isinstance(text, Text) and st == Status(True, True, 6, d.MAV_AUTOPILOT_ARDUPILOTMEGA)
     (st,) = ap.decode(wire(d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA, armed, 4, 4, 3)))
-    assert st.main_mode == COMPANION_MODE  # engaged, whatever ArduCopter's own mode underneath
+    assert st.companion and st.mode == 4  # engaged, whatever ArduCopter's own mode underneath
     _, st = ap.decode(wire(d.MAVLink_statustext_message(2, b"BRF: released after 104 ms silence", 0, 0)))
-    assert st == Status(True, ARDUCOPTER_MODE_BASE + 4, d.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    assert st == Status(True, False, 4, d.MAV_AUTOPILOT_ARDUPILOTMEGA)
     assert len(ap.decode(wire(d.MAVLink_statustext_message(4, b"BRF: ignored 3, last from 2/191", 0, 0)))) == 1  # no change
 
 
@@ -140,11 +139,15 @@ def test_ardupilot_streams_outputs_and_control_request():
 def test_px4_adapter_is_todays_path():
     px4, c = Px4MavlinkAdapter(SETTINGS), codec()
     (mode,) = parse(px4.request_control(c))
-    assert mode.command == d.MAV_CMD_DO_SET_MODE and mode.param2 == COMPANION_MODE  # OFFBOARD
+    assert mode.command == d.MAV_CMD_DO_SET_MODE and mode.param2 == 6  # PX4's main mode OFFBOARD
     hb = d.MAVLink_heartbeat_message(
         d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_PX4, d.MAV_MODE_FLAG_SAFETY_ARMED, px4_custom_mode(6), 4, 3
     )
-    assert px4.decode(wire(hb)) == [Status(True, 6, d.MAV_AUTOPILOT_PX4)]
+    assert px4.decode(wire(hb)) == [Status(True, True, 6, d.MAV_AUTOPILOT_PX4)]
+    hb = d.MAVLink_heartbeat_message(
+        d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_PX4, d.MAV_MODE_FLAG_SAFETY_ARMED, px4_custom_mode(3), 4, 3
+    )
+    assert px4.decode(wire(hb)) == [Status(True, False, 3, d.MAV_AUTOPILOT_PX4)]  # POSCTL
     assert px4.refuses(d.MAV_AUTOPILOT_PX4, (1 << 24) | (13 << 16)) is None
     assert "v1.14" in px4.refuses(d.MAV_AUTOPILOT_PX4, (1 << 24) | (14 << 16))
     msgs = parse(px4.stream_requests(c))

@@ -10,11 +10,13 @@ from numpy.testing import assert_allclose
 from failsafe.control.controllers import load_gains
 from failsafe.control.controllers.base import VehicleState
 from failsafe.control.planner import PlanError
+from failsafe.core import events as ev
 from failsafe.core.detection import FailureDetector
 from failsafe.core.landing import plan_landing
-from failsafe.core.machine import Disarm, Event, FailsafeMachine, Override, Phase, Release, SetMode
+from failsafe.core.machine import Disarm, FailsafeMachine, Override, Phase, Release, RequestControl
+from failsafe.core.messages import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position
 from failsafe.core.settings import load_settings
-from failsafe.core.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, Sample, StateAssembler
+from failsafe.core.telemetry import Sample, StateAssembler
 from failsafe.model.airframe import load_airframe
 
 from .conftest import FAILSAFE_DATA
@@ -288,9 +290,9 @@ def test_a_plan_from_any_flight_state_brakes_first(vel):
 
 def test_the_machine_says_it_brakes_first():
     m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
-    events = [a for a in m._make_plan(sample(0.0, pos=(0.0, 0.0, -10.0), vel=(6.0, 0.0, 0.0))) if isinstance(a, Event)]
-    assert [e.name for e in events] == ["brakes_first", "planned"]
-    assert events[0].fields["within_bound"] is True and events[0].fields["speed_m_s"] == 6.0
+    events = [a for a in m._make_plan(sample(0.0, pos=(0.0, 0.0, -10.0), vel=(6.0, 0.0, 0.0))) if isinstance(a, ev.Event)]
+    assert [type(e) for e in events] == [ev.BrakesFirst, ev.Planned]
+    assert events[0].within_bound is True and events[0].speed_m_s == 6.0
 
 
 def test_fixed_and_offset_sites():
@@ -332,7 +334,7 @@ def sample(t, pos=(0.0, 0.0, -5.0), vel=(0.0, 0.0, 0.0), omega=(0.0, 0.0, 0.0)):
 
 def flying_machine():
     m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
-    m.on_status(True, 3, 2, 0.0)  # armed, POSCTL, in air
+    m.on_status(True, False, 3, 2, 0.0)  # armed, POSCTL, in air
     m.on_sample(sample(10.0), 0.0)
     return m
 
@@ -350,7 +352,7 @@ def kinds(actions):
 def test_engage_sends_override_then_offboard():
     m = flying_machine()
     acts = m.on_detection(detection(2), 1.0)
-    assert kinds(acts) == ["Event", "Override", "SetMode", "Event"]  # the request at once, behind the first override
+    assert kinds(acts) == ["Detected", "Override", "RequestControl", "Engaging"]  # the request at once, behind the first override
     ov = acts[1]
     assert ov.time_usec == 10_000_000
     assert ov.controls[1] == 0.0 and ov.controls[0] == 0.0  # motor 2 and its X-frame opposite, motor 1
@@ -359,20 +361,20 @@ def test_engage_sends_override_then_offboard():
     retry = SETTINGS.engage.mode_retry_s
     assert m.tick(1.0 + 0.5 * retry) == []
     again = m.tick(1.0 + retry)  # no samples came: the stream task's retry (the service puts the last override in front)
-    assert again[0] == SetMode(6) and again[1].name == "offboard_retry"
+    assert again[0] == RequestControl() and isinstance(again[1], ev.ControlRetry)
     acts = m.on_sample(sample(10.01), 1.0 + 2.5 * retry)
     i = kinds(acts).index("Override")
-    assert kinds(acts)[i + 1 :] == ["SetMode", "Event"]  # a retry on a sample goes behind that sample's override
+    assert kinds(acts)[i + 1 :] == ["RequestControl", "ControlRetry"]  # a retry on a sample goes behind that sample's override
     assert m.on_sample(sample(10.02), 1.0 + 2.7 * retry)[-1] == Override(10_020_000, m.last_controls)  # not yet again
 
 
 def test_lockstep_asks_for_offboard_with_the_first_override():
     lock = dataclasses.replace(SETTINGS, link=dataclasses.replace(SETTINGS.link, lockstep=True))
     m = FailsafeMachine(lock, AIRFRAME, GAINS)
-    m.on_status(True, 3, 2, 0.0)
+    m.on_status(True, False, 3, 2, 0.0)
     m.on_sample(sample(10.0), 0.0)
     acts = m.on_detection(detection(2), 1.0)
-    assert kinds(acts)[:3] == ["Event", "Override", "SetMode"]  # as on a real-time link
+    assert kinds(acts)[:3] == ["Detected", "Override", "RequestControl"]  # as on a real-time link
 
 
 def test_accepted_ack_confirms_offboard_and_refusal_keeps_asking():
@@ -380,20 +382,20 @@ def test_accepted_ack_confirms_offboard_and_refusal_keeps_asking():
     m.on_detection(detection(2), 1.0)
     m.tick(1.1)
     acts = m.on_ack(176, 1, 1.11)  # MAV_RESULT_TEMPORARILY_REJECTED
-    assert acts[0].name == "offboard_refused" and m.phase is Phase.ENGAGING
+    assert isinstance(acts[0], ev.ControlRefused) and m.phase is Phase.ENGAGING
     assert m.on_ack(400, 0, 1.12) == []  # another command's ACK confirms nothing
     acts = m.on_ack(176, 0, 1.13)
-    assert m.phase is Phase.LANDING and acts[0].name == "offboard_confirmed" and acts[0].fields["by"] == "command_ack"
-    assert acts[0].fields["engage_time_ms"] == pytest.approx(130.0)
+    assert m.phase is Phase.LANDING and isinstance(acts[0], ev.ControlConfirmed) and acts[0].by == "command_ack"
+    assert acts[0].engage_time_ms == pytest.approx(130.0)
     # EXTENDED_SYS_STATE before the next HEARTBEAT: the machine's mode is OFFBOARD now, no abort
-    assert m.on_status(m.status.armed, m.status.main_mode, 2, 1.2) == [] and m.phase is Phase.LANDING
+    assert m.on_status(m.status.armed, m.status.companion, m.status.mode, 2, 1.2) == [] and m.phase is Phase.LANDING
 
 
 def test_not_flying_ignores_detection():
     m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
-    m.on_status(False, 3, 1, 0.0)
+    m.on_status(False, False, 3, 1, 0.0)
     acts = m.on_detection(detection(2), 0.0)
-    assert kinds(acts) == ["Event"] and acts[0].name == "detection_ignored"
+    assert kinds(acts) == ["DetectionIgnored"]
     assert m.phase is Phase.MONITORING
 
 
@@ -401,24 +403,27 @@ def test_offboard_confirmation_plan_and_streaming():
     m = flying_machine()
     m.on_detection(detection(2), 1.0)
     acts = m.on_sample(sample(10.01), 1.01)
-    assert any(isinstance(a, Event) and a.name == "planned" for a in acts)
+    assert any(isinstance(a, ev.Planned) for a in acts)
     ov = [a for a in acts if isinstance(a, Override)]
     assert len(ov) == 1 and ov[0].time_usec == 10_010_000
-    assert kinds(acts)[kinds(acts).index("Override") + 1 :] == ["SetMode", "Event"]  # not confirmed yet: a retry behind it
-    acts = m.on_status(True, 6, None, 1.02)
-    assert m.phase is Phase.LANDING and acts[0].name == "offboard_confirmed"
+    assert kinds(acts)[kinds(acts).index("Override") + 1 :] == [
+        "RequestControl",
+        "ControlRetry",
+    ]  # not confirmed yet: a retry behind it
+    acts = m.on_status(True, True, 6, None, 1.02)
+    assert m.phase is Phase.LANDING and isinstance(acts[0], ev.ControlConfirmed)
 
 
 def test_offboard_retries_then_aborts():
     m = flying_machine()
     acts = m.on_detection(detection(2), 0.0)
     t, wall = 10.0, 0.0
-    retries = sum(isinstance(a, SetMode) for a in acts)  # the first request, with the first override
+    retries = sum(isinstance(a, RequestControl) for a in acts)  # the first request, with the first override
     while m.phase is Phase.ENGAGING:
         t += 0.01
         wall += 0.1
         acts = m.on_sample(sample(t), wall)
-        retries += sum(isinstance(a, SetMode) for a in acts)
+        retries += sum(isinstance(a, RequestControl) for a in acts)
         assert wall < 60
     assert m.phase is Phase.ABORTED and retries == SETTINGS.engage.mode_retries
     assert wall <= (SETTINGS.engage.mode_retries + 2) * max(0.1, SETTINGS.engage.mode_retry_s)
@@ -429,7 +434,7 @@ def test_stale_telemetry_holds_safe_descent():
     m = flying_machine()
     m.on_detection(detection(2), 0.0)
     acts = m.on_stale(0.2, 0.3)
-    assert acts[0].name == "telemetry_stale"
+    assert isinstance(acts[0], ev.TelemetryStale)
     ov = acts[1]
     w = math.sqrt(
         SETTINGS.control.safe_descent_thrust_fraction
@@ -439,37 +444,37 @@ def test_stale_telemetry_holds_safe_descent():
     )
     assert_allclose(sorted(ov.controls), [0.0, 0.0, w / AIRFRAME.motor_speed_max_rad_s, w / AIRFRAME.motor_speed_max_rad_s])
     acts = m.on_sample(sample(10.5), 0.4)
-    assert acts[0].name == "telemetry_resumed"
+    assert isinstance(acts[0], ev.TelemetryResumed)
 
 
 def test_second_failure_out_of_scope_keeps_descending():
     m = flying_machine()
     m.on_detection(detection(2), 0.0)
-    m.on_status(True, 6, None, 0.1)
+    m.on_status(True, True, 6, None, 0.1)
     acts = m.on_detection(detection(3), 0.2)
-    assert acts[0].name == "second_failure_out_of_scope" and m.phase is Phase.LANDING
+    assert isinstance(acts[0], ev.SecondFailureOutOfScope) and m.phase is Phase.LANDING
     assert isinstance(m.on_sample(sample(10.02), 0.3)[-1], Override)
 
 
 def test_leaving_offboard_hands_back():
     m = flying_machine()
     m.on_detection(detection(2), 0.0)
-    m.on_status(True, 6, None, 0.1)
-    acts = m.on_status(True, 3, None, 0.2)
-    assert m.phase is Phase.ABORTED and isinstance(acts[-1], Release) and "left OFFBOARD" in acts[0].fields["reason"]
+    m.on_status(True, True, 6, None, 0.1)
+    acts = m.on_status(True, False, 3, None, 0.2)
+    assert m.phase is Phase.ABORTED and isinstance(acts[-1], Release) and "left the companion's mode" in acts[0].reason
 
 
 def test_touchdown_ramp_disarm_done_and_new_flight():
     m = flying_machine()
     m.on_detection(detection(2), 0.0)
-    m.on_status(True, 6, None, 0.1)
+    m.on_status(True, True, 6, None, 0.1)
     t = 10.01
     m.on_sample(sample(t), 0.1)  # plans
     t += m.landing.descent_start_s + 0.1
     m.on_sample(sample(t, pos=(0.0, 0.0, -1.0)), 0.2)
-    m.on_status(True, 6, 1, 0.3)  # the vehicle reports on-ground
+    m.on_status(True, True, 6, 1, 0.3)  # the vehicle reports on-ground
     acts = m.on_sample(sample(t + 0.01, pos=(0.0, 0.0, m.landing.contact_down_m)), 0.3)
-    assert m.phase is Phase.TOUCHDOWN and any(isinstance(a, Event) and a.name == "touchdown" for a in acts)
+    assert m.phase is Phase.TOUCHDOWN and any(isinstance(a, ev.Touchdown) for a in acts)
     seen = []
     for k in range(1, 100):
         acts = m.on_sample(sample(t + 0.01 + k * 0.01, pos=(0.0, 0.0, m.landing.contact_down_m)), 0.3 + k * 0.01)
@@ -480,16 +485,16 @@ def test_touchdown_ramp_disarm_done_and_new_flight():
     assert all(a.controls[2] >= b.controls[2] for a, b in zip(overrides, overrides[1:]))  # ramps down
     assert overrides[-1].controls == (0.0, 0.0, 0.0, 0.0)
     assert any(isinstance(a, Disarm) for a in seen) and isinstance(seen[-1], Release)
-    m.on_status(False, 3, 1, 2.0)
-    acts = m.on_status(True, 3, 1, 3.0)
-    assert m.phase is Phase.MONITORING and acts[0].name == "monitoring"
+    m.on_status(False, False, 3, 1, 2.0)
+    acts = m.on_status(True, False, 3, 1, 3.0)
+    assert m.phase is Phase.MONITORING and isinstance(acts[0], ev.Monitoring)
 
 
 def test_shutdown_mid_landing_says_what_it_hands_back():
     m = flying_machine()
     m.on_detection(detection(2), 0.0)
     acts = m.shutdown("SIGTERM")
-    assert "handing control back" in acts[0].fields["reason"] and "motors 2 and 1 off" in acts[0].fields["reason"]
+    assert "handing control back" in acts[0].reason and "motors 2 and 1 off" in acts[0].reason
     assert isinstance(acts[1], Release)
 
 
@@ -509,8 +514,8 @@ def test_there_is_always_a_plan(pos, vel):
         assert end.pos_ned_m[2] == pytest.approx(lp.contact_down_m + s.touchdown_overshoot_m)
         assert all(math.isfinite(seg.duration_s) for seg in lp.plan.segments)
     m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
-    names = [a.name for a in m._make_plan(sample(0.0, pos=pos, vel=vel)) if isinstance(a, Event)]
-    assert names[-1] == "planned" and "plan_fallback" not in names
+    kinds_ = [type(a) for a in m._make_plan(sample(0.0, pos=pos, vel=vel)) if isinstance(a, ev.Event)]
+    assert kinds_[-1] is ev.Planned and ev.PlanFallback not in kinds_
 
 
 # ---- touchdown on an estimator that misreads the ground, and the model detector near the ground ----------
@@ -521,16 +526,16 @@ PX4_DDS_SETTINGS = load_settings(FAILSAFE_DATA / "failsafe_px4_dds.toml")
 def _descending_px4_machine():
     """Engaged on the PX4-DDS settings (touchdown.contact_hold_s, spin_stop_fraction on), past the descent start."""
     m = FailsafeMachine(PX4_DDS_SETTINGS, AIRFRAME, GAINS)
-    m.on_status(True, 3, 2, 0.0)
+    m.on_status(True, False, 3, 2, 0.0)
     m.on_sample(sample(10.0), 0.0)
     m.on_detection(detection(2), 0.0)
-    m.on_status(True, 6, None, 0.1)
+    m.on_status(True, True, 6, None, 0.1)
     m.on_sample(sample(10.01), 0.1)  # plans
     return m, 10.01 + m.landing.descent_start_s + 0.1
 
 
 def _touchdowns(acts):
-    return [a for a in acts if isinstance(a, Event) and a.name == "touchdown"]
+    return [a for a in acts if isinstance(a, ev.Touchdown)]
 
 
 def test_the_spin_stopping_near_the_ground_under_thrust_is_a_touchdown():
@@ -540,7 +545,7 @@ def test_the_spin_stopping_near_the_ground_under_thrust_is_a_touchdown():
         assert not _touchdowns(m.on_sample(sample(t + 0.01 * k, pos=(0, 0, low), vel=(0, 0, 0.3), omega=(0, 0, 8.0)), 0.2))
     m.last_controls = (0.0, 0.0, 0.95, 0.95)  # the pair pushing near its hover speed (0.91 of w_max)
     (td,) = _touchdowns(m.on_sample(sample(t + 0.2, pos=(0, 0, low), vel=(0, 0, 0.3), omega=(0, 0, 3.0)), 0.3))
-    assert td.fields["by"] == "spin_stopped" and td.fields["spin_peak_rad_s"] == 8.0 and m.phase is Phase.TOUCHDOWN
+    assert td.by == "spin_stopped" and td.spin_peak_rad_s == 8.0 and m.phase is Phase.TOUCHDOWN
 
 
 @pytest.mark.parametrize(
@@ -563,10 +568,10 @@ def test_standing_at_contact_height_with_a_noisy_vertical_speed_is_a_touchdown_w
     """EKF2's vertical speed on the ground after the spin read 0.3-0.9 m/s (measured): the speed check never
     holds, but contact height held for touchdown.contact_hold_s (0.2 s in the PX4-DDS config) does."""
     m = FailsafeMachine(settings, AIRFRAME, GAINS)
-    m.on_status(True, 3, 2, 0.0)
+    m.on_status(True, False, 3, 2, 0.0)
     m.on_sample(sample(10.0), 0.0)
     m.on_detection(detection(2), 0.0)
-    m.on_status(True, 6, None, 0.1)
+    m.on_status(True, True, 6, None, 0.1)
     m.on_sample(sample(10.01), 0.1)
     t = 10.01 + m.landing.descent_start_s + 0.1
     found = []
@@ -577,7 +582,7 @@ def test_standing_at_contact_height_with_a_noisy_vertical_speed_is_a_touchdown_w
         )
     assert bool(found) is lands
     if lands:
-        assert found[0].fields["by"] == "contact_height" and found[0].fields["time_s"] == pytest.approx(t + 0.2, abs=0.011)
+        assert found[0].by == "contact_height" and found[0].time_s == pytest.approx(t + 0.2, abs=0.011)
 
 
 def _model_detection(motor=4, t=10.0):
@@ -591,21 +596,18 @@ def test_a_model_detection_below_min_height_is_ignored_and_judged_again_higher_u
     """A false 'motor 4' from the model detector at 0.13 m in one PX4 take-off of six (the gear's ground
     reaction is not in the model): below detection.model.min_height_m (0.5 m) it is ignored, by name."""
     m = FailsafeMachine(PX4_DDS_SETTINGS, AIRFRAME, GAINS)
-    m.on_status(True, 3, 2, 0.0)  # armed and in the air
+    m.on_status(True, False, 3, 2, 0.0)  # armed and in the air
     m.on_sample(sample(10.0, pos=(0.0, 0.0, down_m)), 0.0)
     acts = m.on_detection(_model_detection(), 0.0)
     if engages:
         assert m.phase is Phase.ENGAGING
     else:
-        (ev,) = acts
-        assert (
-            ev.name == "detection_ignored"
-            and "min_height_m" in ev.fields["reason"]
-            and ev.fields["height_m"] == pytest.approx(0.125)
-        )
+        (ignored,) = acts
+        assert isinstance(ignored, ev.DetectionIgnored) and "min_height_m" in ignored.reason
+        assert ignored.height_m == pytest.approx(0.125)
         assert m.phase is Phase.MONITORING
         esc = m.on_detection(detection(4), 0.0)  # ESC evidence is not the model's: acted on at any height
-        assert m.phase is Phase.ENGAGING and kinds(esc)[0] == "Event"
+        assert m.phase is Phase.ENGAGING and kinds(esc)[0] == "Detected"
 
 
 def test_a_heartbeat_with_the_old_mode_right_after_the_ack_is_asked_again_not_handed_back():
@@ -616,11 +618,11 @@ def test_a_heartbeat_with_the_old_mode_right_after_the_ack_is_asked_again_not_ha
     m.on_detection(detection(2), 1.0)
     m.on_ack(176, 0, 1.004)  # confirmed by the ACK
     assert m.phase is Phase.LANDING
-    acts = m.on_status(True, 4, None, 1.010)
-    assert m.phase is Phase.LANDING and acts[0].name == "heartbeat_before_mode" and acts[1] == SetMode(6)
-    assert m.on_status(True, 6, None, 1.5) == [] and m.phase is Phase.LANDING  # the next one shows OFFBOARD
-    acts = m.on_status(True, 3, None, 1.6)  # now a different mode is the pilot's: handed back at once
-    assert m.phase is Phase.ABORTED and "left OFFBOARD" in acts[0].fields["reason"]
+    acts = m.on_status(True, False, 4, None, 1.010)
+    assert m.phase is Phase.LANDING and isinstance(acts[0], ev.HeartbeatBeforeMode) and acts[1] == RequestControl()
+    assert m.on_status(True, True, 6, None, 1.5) == [] and m.phase is Phase.LANDING  # the next one shows OFFBOARD
+    acts = m.on_status(True, False, 3, None, 1.6)  # now a different mode is the pilot's: handed back at once
+    assert m.phase is Phase.ABORTED and "left the companion's mode" in acts[0].reason
 
 
 def test_the_old_mode_past_the_grace_is_handed_back():
@@ -628,7 +630,7 @@ def test_the_old_mode_past_the_grace_is_handed_back():
     m.on_detection(detection(2), 1.0)
     m.on_ack(176, 0, 1.004)
     grace = SETTINGS.engage.ack_heartbeat_grace_s
-    acts = m.on_status(True, 4, None, 1.004 + grace + 0.01)
+    acts = m.on_status(True, False, 4, None, 1.004 + grace + 0.01)
     assert m.phase is Phase.ABORTED and isinstance(acts[-1], Release)
 
 
@@ -636,10 +638,10 @@ def test_an_engagement_acked_before_any_sample_still_plans_from_the_next_samples
     """A restarted daemon (resume) detects the failure from ESC flags and has OFFBOARD acked before its first
     attitude/position sample; measured in a kill -9 run it then never planned and hovered for 80 s."""
     m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
-    m.on_status(True, 3, 2, 0.0)  # armed, in the air: no sample yet
+    m.on_status(True, False, 3, 2, 0.0)  # armed, in the air: no sample yet
     m.on_detection(detection(2), 0.0)
     m.on_ack(176, 0, 0.001)
     assert m.phase is Phase.LANDING and m.landing is None
     m.on_sample(sample(10.0), 0.01)
     acts = m.on_sample(sample(10.01), 0.02)
-    assert m.landing is not None and any(isinstance(a, Event) and a.name == "planned" for a in acts)
+    assert m.landing is not None and any(isinstance(a, ev.Planned) for a in acts)

@@ -10,6 +10,7 @@ from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
 from failsafe.core import gyro_attitude as ga
+from failsafe.core.events import Done, Engaging
 
 from .conftest import FAILSAFE_DATA
 
@@ -118,7 +119,7 @@ def _imu_msg(time_s, gyro):
 
 
 def test_px4_dds_adapter_flies_on_the_integrated_gyros_while_engaged_and_on_px4s_attitude_otherwise():
-    from failsafe.core.telemetry import Attitude
+    from failsafe.core.messages import Attitude
 
     a = _adapter(engaged_attitude="gyro", gyro_max_gap_s=0.05)
     spin = (0.0, 0.0, 8.0)
@@ -126,7 +127,7 @@ def test_px4_dds_adapter_flies_on_the_integrated_gyros_while_engaged_and_on_px4s
     wrong = _wxyz(Rotation.from_euler("x", 20.0, degrees=True))  # what a drifting EKF2 would send
     (first,) = a.decode(_att_msg(1.000, level, spin))
     assert first.quat_wxyz == pytest.approx(level)  # not engaged: PX4's own, and the seed
-    a.on_event("engaging", {"off_motors": [1, 2], "flying_motors": [3, 4]})
+    a.on_event(Engaging([1, 2], [3, 4], "reduced_attitude"))
     for k in range(1, 26):
         a.decode(_imu_msg(1.0 + 0.008 * k, spin))
     (att,) = [o for o in a.decode(_att_msg(1.200, wrong, spin)) if isinstance(o, Attitude)]
@@ -137,7 +138,7 @@ def test_px4_dds_adapter_flies_on_the_integrated_gyros_while_engaged_and_on_px4s
     (att,) = a.decode(_att_msg(1.310, wrong, spin))
     assert att.quat_wxyz == pytest.approx(wrong) and a.counters["gyro_attitude_gap_ended"] == 1
     a.decode(_imu_msg(1.320, (math.nan, 0.0, 0.0)))  # corrupt network input: counted, never raised
-    a.on_event("done", {})
+    a.on_event(Done())
     (att,) = a.decode(_att_msg(2.0, wrong, spin))
     assert att.quat_wxyz == pytest.approx(wrong)  # landed: PX4's again
 
@@ -145,7 +146,7 @@ def test_px4_dds_adapter_flies_on_the_integrated_gyros_while_engaged_and_on_px4s
 def test_px4_dds_adapter_with_engaged_attitude_autopilot_passes_px4s_attitude_through():
     a = _adapter(engaged_attitude="autopilot")
     a.decode(_att_msg(1.0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 8.0)))
-    a.on_event("engaging", {"off_motors": [1, 2], "flying_motors": [3, 4]})
+    a.on_event(Engaging([1, 2], [3, 4], "reduced_attitude"))
     a.decode(_imu_msg(1.008, (0.0, 0.0, 8.0)))
     q = _wxyz(Rotation.from_euler("x", 20.0, degrees=True))
     (att,) = a.decode(_att_msg(1.01, q, (0.0, 0.0, 8.0)))
@@ -157,9 +158,9 @@ def test_px4_dds_adapter_with_engaged_attitude_autopilot_passes_px4s_attitude_th
 def test_px4_dds_adapter_judges_ekf2_delay_max_from_a_real_param_value(delay_ms, event):
     """The adapter asks for EKF2_DELAY_MAX at start; 9 rad/s x 200 ms (the SITL default, where every landing
     crashed) is past 1 rad and is warned about by name, with the largest horizon allowed."""
-    from failsafe.daemon.eventlog import gcs_text
+    from failsafe.core.messages import ParamValue
     from failsafe.mavlink import dialect as d
-    from failsafe.mavlink.codec import Codec, ParamValue, decode_common
+    from failsafe.mavlink.codec import Codec, decode_common
 
     a = _adapter()
     reqs = a.stream_requests(Codec(1, 191, 1, 1, None))
@@ -167,8 +168,8 @@ def test_px4_dds_adapter_judges_ekf2_delay_max_from_a_real_param_value(delay_ms,
     msg = d.MAVLink_param_value_message(b"EKF2_DELAY_MAX", delay_ms, d.MAV_PARAM_TYPE_REAL32, 900, 12)
     pv = decode_common(msg)
     assert pv == ParamValue("EKF2_DELAY_MAX", delay_ms)
-    ((name, fields),) = a.on_param(pv.name, pv.value)
-    assert name == event and fields["phase_rad"] == pytest.approx(9.0 * delay_ms * 1e-3)
+    (said,) = a.on_param(pv.name, pv.value)
+    assert said.name == event and said.phase_rad == pytest.approx(9.0 * delay_ms * 1e-3)
     if event == "vehicle_config_warning":
-        assert fields["allowed_ms"] == pytest.approx(111.1) and "EKF2_DELAY_MAX 200 ms" in gcs_text(name, fields)[1]
+        assert said.allowed_ms == pytest.approx(111.1) and "EKF2_DELAY_MAX 200 ms" in said.gcs_text()[1]
     assert a.on_param("EKF2_GPS_DELAY", 110.0) == [] and a.on_param("EKF2_DELAY_MAX", math.nan) == []

@@ -264,7 +264,7 @@ def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
                          tmp_path / "f.jsonl")  # fmt: skip
         tail = EventTail(tmp_path / "f.jsonl")
         t0 = time.monotonic()
-        while tail.first("offboard_confirmed") is None:
+        while tail.first("control_confirmed") is None:
             tail.poll()
             assert time.monotonic() - t0 < 30, tail.events
             time.sleep(0.05)

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from failsafe.core.detection import FailureDetector
+from failsafe.core.messages import ActuatorOutputs, EscInfo
 from failsafe.core.model_detector import FusedDetector, ModelDetector
 from failsafe.core.settings import load_settings
-from failsafe.core.telemetry import ActuatorOutputs, EscInfo
 from failsafe.model.airframe import load_airframe
 from failsafe.model.specs import ConfigError
 from sitl.analysis.detector_study import Flight, failure_case, healthy_flight

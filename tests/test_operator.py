@@ -10,13 +10,15 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from failsafe import __version__
 from failsafe.adapters.px4_mavlink import overrides_refused
-from failsafe.daemon.eventlog import gcs_text
+from failsafe.core import events as ev
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink.codec import statustext_chunks
 from tests.sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
@@ -24,7 +26,7 @@ from tests.test_daemon_input import DaemonProcess, Vehicle
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
 
-BIN = ROOT / ".venv" / "bin"
+BIN = Path(sys.executable).parent  # the console scripts of the environment running the tests
 HOVER = str(SITL_DATA / "starts" / "hover.toml")
 DAEMON_COMPONENT = 191
 
@@ -97,6 +99,7 @@ def test_gcs_hears_the_failsafe_sequence_for_an_injected_failure(flight):
         "Failsafe touchdown",
         "Failsafe done",
     ]
+    assert texts[0] == f"Failsafe {__version__} monitoring (reduced_attitude)"  # the first says which build guards it
     where = [next((i for i, t in enumerate(texts) if t.startswith(s)), None) for s in steps]
     assert None not in where and where == sorted(where), (texts, [e["event"] for e in daemon.events()], sitl.log_text()[-1500:])
     sev = dict((t, s) for s, t in said)
@@ -127,13 +130,18 @@ def test_failsafe_plot_title_names_flight_controller_airframe_and_outcome(flight
 
 
 def test_gcs_text_covers_every_step_and_names_the_reason():
-    assert gcs_text("detected", {"motor": 3, "kind": "propeller_loss", "source": "rpm_high"}) == (
+    assert ev.Detected(3, "propeller_loss", "rpm_high", 1.0).gcs_text() == (
         d.MAV_SEVERITY_CRITICAL, "Failsafe: motor 3 propeller lost (rpm high)")  # fmt: skip
-    sev, text = gcs_text("aborted", {"reason": "vehicle disarmed during landing"})
+    sev, text = ev.Aborted("vehicle disarmed during landing").gcs_text()
     assert sev == d.MAV_SEVERITY_CRITICAL and text.endswith("vehicle disarmed during landing")
-    assert gcs_text("planned", {"site_ned_m": [1.24, -0.3, 0.0], "duration_s": 9.6})[1] == (
+    assert ev.Planned([1.24, -0.3, 0.0], 9.6, 5.0, 2, [0, 0, -5.0], [0, 0, 0]).gcs_text()[1] == (
         "Failsafe landing at N+1.2 E-0.3 m, ETA 10 s")  # fmt: skip
-    assert gcs_text("first_override", {}) is None
+    assert ev.VehicleFound("127.0.0.1:14580", __version__, "reduced_attitude").gcs_text() == (
+        d.MAV_SEVERITY_INFO, f"Failsafe {__version__} monitoring (reduced_attitude)")  # fmt: skip
+    assert ev.Monitoring("vehicle armed again").gcs_text() is None  # not every event is the GCS's
+    # the core's severities are MAVLink's (the core does not import pymavlink)
+    for name in ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO"):
+        assert getattr(ev, f"SEVERITY_{name}") == getattr(d, f"MAV_SEVERITY_{name}")
     chunks = statustext_chunks("x" * 120, 7)
     assert [(i, s, len(p)) for i, s, p in chunks] == [(7, 0, 50), (7, 1, 50), (7, 2, 20)]
     assert statustext_chunks("y" * 100, 8)[-1] == (8, 2, b"")  # an exact multiple of 50 ends with an empty chunk

@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 from failsafe.control.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
 from failsafe.control.controllers.base import arm_frame, arm_inertia, birotor_motor_speeds
 from failsafe.control.controllers.paper_pid import euler_rates, pitch_torque
-from failsafe.control.planner import Sample
+from failsafe.control.planner import Setpoint
 from failsafe.model.rotation import euler_from_rotmat, quat_from_euler
 from sitl.model.physics import State, derivative
 
@@ -88,7 +88,7 @@ def hover_state(af, failed, yaw_rate=7.47, pos=(0.0, 0.0, -5.0)):
 def test_hover_command_every_failed_motor(request, frame, failed):
     af = request.getfixturevalue(frame)
     c = make_controller("paper_pid", af, failed, GAINS, 0.01)
-    out = c.update(0.0, hover_state(af, failed), Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0)))
+    out = c.update(0.0, hover_state(af, failed), Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0)))
     b = af.birotor(failed)
     w = af.hover_motor_speed_birotor_rad_s
     assert out.motor_speed_cmd_rad_s[failed - 1] == 0.0
@@ -110,7 +110,7 @@ def test_hover_command_every_failed_motor(request, frame, failed):
 def test_non_finite_state_raises(paper_airframe, field, value):
     c = make_controller("paper_pid", paper_airframe, 2, GAINS, 0.01)
     st = dataclasses.replace(hover_state(paper_airframe, 2), **{field: value})
-    sp = Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0))
+    sp = Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0))
     with pytest.raises(NonFiniteInput, match=rf"controller input state.{field} = .* is not finite"):
         c.update(0.0, st, sp)
     # the controller's memory was not touched: a good sample still hovers exactly
@@ -122,12 +122,12 @@ def test_non_finite_setpoint_and_time_raise(paper_airframe):
     c = make_controller("paper_pid", paper_airframe, 2, GAINS, 0.01)
     st = hover_state(paper_airframe, 2)
     with pytest.raises(NonFiniteInput, match=r"setpoint.acc_ned_m_s2"):
-        c.update(0.0, st, Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, math.nan, 0)))
+        c.update(0.0, st, Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, math.nan, 0)))
     with pytest.raises(NonFiniteInput, match=r"t_s = nan"):
-        c.update(math.nan, st, Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0)))
+        c.update(math.nan, st, Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0)))
     with pytest.raises(NonFiniteInput, match=r"quat_wxyz \(norm\)"):
         c.update(
-            0.0, dataclasses.replace(st, quat_wxyz=(0.0, 0.0, 0.0, 0.0)), Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0))
+            0.0, dataclasses.replace(st, quat_wxyz=(0.0, 0.0, 0.0, 0.0)), Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0))
         )
 
 

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import io
 import math
 
 import pytest
@@ -18,16 +17,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from failsafe.control.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
-from failsafe.control.planner import PlanError
-from failsafe.control.planner import Sample as Setpoint
+from failsafe.control.planner import PlanError, Setpoint
 from failsafe.core.detection import STATUSTEXT_RE, FailureDetector
 from failsafe.core.landing import plan_landing
 from failsafe.core.machine import Phase
+from failsafe.core.messages import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position
 from failsafe.core.settings import load_settings
-from failsafe.core.telemetry import ActuatorOutputs, Attitude, EscInfo, EscStatus, Position, StateAssembler
-from failsafe.daemon.eventlog import EventLog
-from failsafe.daemon.service import FailsafeService
-from failsafe.daemon.tlog import TlogWriter
+from failsafe.core.telemetry import StateAssembler
+from failsafe.daemon.policy import DaemonCore, Log
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder
 from failsafe.model.airframe import load_airframe
@@ -35,6 +32,8 @@ from failsafe.model.airframe import load_airframe
 from .conftest import FAILSAFE_DATA
 
 SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
+AIRFRAME_X = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+GAINS_RA = load_gains("reduced_attitude", FAILSAFE_DATA / "controllers" / "reduced_attitude.toml")
 AIRFRAME = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
 WMAX = AIRFRAME.motor_speed_max_rad_s
 PROP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -223,18 +222,16 @@ datagram = st.tuples(
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(seq=st.lists(datagram, max_size=80))
-def test_no_datagram_sequence_without_a_failure_engages(seq, tmp_path):
-    svc = FailsafeService(SETTINGS, connect="udpin://127.0.0.1:9", log=EventLog("json", io.StringIO()),
-                          tlog_path=tmp_path / "p.tlog")  # fmt: skip
-    svc.tlog = TlogWriter(tmp_path / "p.tlog")
+def test_no_datagram_sequence_without_a_failure_engages(seq):
+    """The daemon's whole policy (sans-IO: the datagrams straight in) never engages on telemetry without a
+    failure, whatever the fields hold, and no handler ever raises."""
+    core = DaemonCore(SETTINGS, AIRFRAME_X, GAINS_RA, now_s=0.0, connect="udpin://127.0.0.1:9")
     enc_v, enc_o = new_encoder(1, 1), new_encoder(7, 1)
     last_fraction = [0.5]
-    try:
-        for kind, v in seq:
-            if kind == "outputs":
-                last_fraction[0] = v[4]
-            svc.on_datagram(_frame(kind, v, enc_v, enc_o, last_fraction), ("127.0.0.1", 14580))
-            assert svc.machine.phase is Phase.MONITORING and not svc.streaming
-        assert svc.counters["handler_errors"] == 0
-    finally:
-        svc.tlog.close()
+    for k, (kind, v) in enumerate(seq):
+        if kind == "outputs":
+            last_fraction[0] = v[4]
+        acts = core.receive(_frame(kind, v, enc_v, enc_o, last_fraction), ("127.0.0.1", 14580), 0.01 * k)
+        assert core.machine.phase is Phase.MONITORING and not core.streaming
+        assert not any(isinstance(a, Log) and a.name == "first_override" for a in acts)
+    assert core.counters["handler_errors"] == 0

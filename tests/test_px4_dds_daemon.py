@@ -60,7 +60,7 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     print("PX4 DDS daemon flight:", json.dumps(r))
     assert r["detected_motor"] == motor, r
     assert r["detection_latency_sim_ms"] < 100.0, r
-    assert r["offboard_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
+    assert r["control_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
     assert r["applied_after_detection_sim_ms"] is not None and r["applied_after_detection_sim_ms"] < 60.0, r
     assert r["daemon_aborted"] is None, r
     assert r["vehicle_config"] is not None and r["vehicle_config"]["event"] == "vehicle_config_checked", r["vehicle_config"]

@@ -24,8 +24,8 @@ if PX4_DIR is None:
         allow_module_level=True,
     )
 
-from failsafe.adapters.dds_transport import VEHICLE_CMD_DO_SET_MODE, Px4DdsTransport  # noqa: E402
-from failsafe.adapters.dds_types import ARMING_STATE_ARMED, NAV_STATE_OFFBOARD  # noqa: E402
+from failsafe.daemon.dds import VEHICLE_CMD_DO_SET_MODE, Px4DdsTransport  # noqa: E402
+from failsafe.daemon.dds_types import ARMING_STATE_ARMED, NAV_STATE_OFFBOARD  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

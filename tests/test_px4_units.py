@@ -6,7 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from failsafe.adapters.dds_transport import DdsInputError, motors_message, topic_prefix
+from failsafe.core.events import Engaging
+from failsafe.daemon.dds import DdsInputError, motors_message, topic_prefix
 from failsafe.model.specs import ConfigError, from_dict, read_toml
 from sitl.backends.px4_hil import (
     DEFAULT_CONFIG,
@@ -170,7 +171,7 @@ def test_px4_dds_adapter_sends_thrust_fractions_that_px4_maps_back_onto_the_roto
         assert back == pytest.approx([0.64, 0.3, 1.0, 0.0], abs=1e-12)
     a = make_adapter("px4-dds", _dds_settings())
     assert a.motor_values([0.5, 0.5, 0.5, 0.5]) == pytest.approx([0.25] * 4)  # (w/w_max)^2 with THR_MDL_FAC 1
-    a.on_event("engaging", {"off_motors": [1, 2], "flying_motors": [4, 3]})
+    a.on_event(Engaging([1, 2], [4, 3], "reduced_attitude"))
     v = a.motor_values([0.0, 0.0, 0.9, 0.8])
     assert math.isnan(v[0]) and math.isnan(v[1]) and v[2:] == pytest.approx([0.81, 0.64])  # NaN = stopped
     from failsafe.mavlink.codec import Codec
@@ -200,23 +201,36 @@ def test_px4_dds_adapter_refuses_autopilots_without_direct_actuator_and_needs_it
         )
 
 
-def test_px4_dds_adapter_streams_offboard_control_mode_from_start_on_a_real_dds_participant():
-    """A real Cyclone participant on loopback (no PX4): start() begins the OffboardControlMode heartbeat at once."""
+def test_the_daemon_opens_the_dds_transport_for_px4_dds_and_streams_offboard_control_mode_from_start(tmp_path):
+    """A real Cyclone participant on loopback (no PX4): the daemon's start opens the DDS transport for the
+    px4-dds adapter, whose OffboardControlMode heartbeat begins at once; the adapter's command goes on DDS."""
+    import io
     import time
 
-    from failsafe.adapters import make_adapter
+    from failsafe.adapters.base import DdsMotors
+    from failsafe.daemon import policy as p
+    from failsafe.daemon.eventlog import EventLog
+    from failsafe.daemon.service import FailsafeService
+    from failsafe.daemon.tlog import TlogWriter
 
-    a = make_adapter("px4-dds", _dds_settings(domain_id=231, namespace="px4_99", offboard_rate_hz=50.0))
-    a.start()
+    svc = FailsafeService(_dds_settings(domain_id=231, namespace="px4_99", offboard_rate_hz=50.0), connect="udpin://127.0.0.1:9",
+                          log=EventLog("json", io.StringIO()), tlog_path=tmp_path / "t.tlog")  # fmt: skip
+    svc.tlog = TlogWriter(tmp_path / "t.tlog")
     try:
-        assert a.transport.prefix_in == "rt/px4_99/fmu/in/"
+        acts = svc.core.start(0.0)
+        assert p.UseTransport("dds") in acts
+        svc.execute(acts)
+        assert svc.dds.prefix_in == "rt/px4_99/fmu/in/"
         time.sleep(0.2)
-        assert a.transport.counters["offboard_mode"] >= 3
-        assert a.output(None, 0, (0.5, 0.5, 0.5, 0.5)) == []  # nothing for the MAVLink link
-        assert a.transport.counters["motors"] == 1
+        assert svc.dds.counters["offboard_mode"] >= 3
+        (out,) = svc.core.adapter.output(None, 0, (0.5, 0.5, 0.5, 0.5))  # nothing for the MAVLink link
+        assert out == DdsMotors((0.25, 0.25, 0.25, 0.25))
+        svc.execute([p.Publish(out.values)])
+        assert svc.dds.counters["motors"] == 1 and svc.counters["actuator_motors_sent"] == 1
     finally:
-        a.close()
-    assert a.transport is None
+        svc._use_transport("mavlink")
+        svc.tlog.close()
+    assert svc.dds is None
 
 
 def test_a_crash_impact_does_not_overflow_the_simulator_messages(cfg):

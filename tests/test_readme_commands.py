@@ -147,12 +147,9 @@ def test_sitl_envelope_rewrites_the_readme_block(tmp_path):
 def test_make_demo_command_lands(tmp_path):
     """`make demo` runs exactly this: the quad-X hover failure with its motor lag, in wind, in loopback."""
     makefile = (ROOT / "Makefile").read_text()
-    assert (
-        "sitl scenario sitl/data/scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo"
-        in makefile
-    )
+    assert "sitl scenario sitl:scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo" in makefile
     r = run(
-        str(BIN / "sitl"), "scenario", "sitl/data/scenarios/hover_failure_x.toml",
+        str(BIN / "sitl"), "scenario", "sitl:scenarios/hover_failure_x.toml",
         "--report", str(tmp_path / "demo.json"), "--plots", str(tmp_path), "--work-dir", str(tmp_path / "run"), timeout=900,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]

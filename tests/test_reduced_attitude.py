@@ -9,7 +9,7 @@ import pytest
 
 from failsafe.control import design as D
 from failsafe.control.controllers import DEFAULT_CONTROLLER, NonFiniteInput, VehicleState, load_gains, make_controller
-from failsafe.control.planner import Sample
+from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import load_airframe
 from sitl.harness.offline import run_offline
 from sitl.harness.scenario import MismatchSpec, StartSpec, load_scenario
@@ -152,14 +152,14 @@ def test_non_finite_input_raises(paper_airframe):
     c = make_controller("reduced_attitude", paper_airframe, 2, GAINS, 0.01)
     st = VehicleState((0.0, 0.0, -5.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, math.nan, 7.0))
     with pytest.raises(NonFiniteInput, match=r"state.omega_frd_rad_s"):
-        c.update(0.0, st, Sample(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0)))
+        c.update(0.0, st, Setpoint(0.0, (0.0, 0.0, -5.0), (0, 0, 0), (0, 0, 0)))
 
 
 def test_saturation_keeps_torque_and_freezes_integrators(paper_airframe):
     """A huge position error saturates the rotors: the torque keeps priority and no integrator winds up."""
     c = make_controller("reduced_attitude", paper_airframe, 2, GAINS, 0.01)
     st = VehicleState((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 7.47))
-    sp = Sample(0.0, (0.0, 0.0, -50.0), (0, 0, 0), (0, 0, 0))
+    sp = Setpoint(0.0, (0.0, 0.0, -50.0), (0, 0, 0), (0, 0, 0))
     out = c.update(0.0, st, sp)
     assert out.saturated
     frozen = list(c.pos.integral_m_s)

@@ -249,7 +249,7 @@ def test_hover_failure_lands_through_20_percent_loss_real_time(tmp_path):
     assert report["outcome"] == "landed", report
     tail = EventTail(tmp_path / "failsafe.jsonl")
     tail.poll()
-    conf = tail.first("offboard_confirmed")
+    conf = tail.first("control_confirmed")
     assert conf and conf["engage_time_ms"] < 100, conf
     assert tail.first("second_failure_out_of_scope") is None  # the model detector judges only the quad it models
     relay = report["link"]["relay"]

@@ -184,7 +184,8 @@ def test_a_telemetry_gap_is_flown_on_the_prediction_and_said_once():
     """control.predict_state: a gap is announced once (telemetry_stale, action 'state prediction'),
     predicted samples keep the loop stepping, and the next real sample resumes without a reset."""
     from failsafe.core.detection import Detection
-    from failsafe.core.machine import MAV_LANDED_STATE_IN_AIR, Event
+    from failsafe.core.events import Event, TelemetryResumed, TelemetryStale
+    from failsafe.core.machine import MAV_LANDED_STATE_IN_AIR
     from failsafe.core.telemetry import Sample
 
     m = _machine()
@@ -192,10 +193,10 @@ def test_a_telemetry_gap_is_flown_on_the_prediction_and_said_once():
     m.on_landed_state(MAV_LANDED_STATE_IN_AIR)
     m.on_detection(Detection(2, "motor_off", "esc_failure_flags", 8.99), 99.99)
     acts = m.on_blind(0.12)
-    assert [(a.name, a.fields["action"]) for a in acts if isinstance(a, Event)] == [("telemetry_stale", "state prediction")]
+    assert [(type(a), a.action) for a in acts if isinstance(a, Event)] == [(TelemetryStale, "state prediction")]
     assert m.on_blind(0.5) == [] and m.blind
     st = spinning_state()
     m.on_sample(Sample(9.0, 9_000_000, st), 100.0, real=False)
     assert m.blind  # a predicted sample does not end the gap
-    names = [a.name for a in m.on_sample(Sample(9.3, 9_300_000, st), 100.3) if isinstance(a, Event)]
-    assert "telemetry_resumed" in names and not m.blind
+    said = [a for a in m.on_sample(Sample(9.3, 9_300_000, st), 100.3) if isinstance(a, Event)]
+    assert any(isinstance(a, TelemetryResumed) for a in said) and not m.blind

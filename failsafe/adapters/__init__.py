@@ -1,24 +1,26 @@
-"""The autopilot seam: one adapter per autopilot, between the daemon's I/O and its pure core.
+"""The autopilot seam: one adapter per autopilot, between the wire and the daemon's pure core.
 
 Where a newcomer finds what:
 
-* the daemon's I/O: :mod:`failsafe.daemon.service` (asyncio, sockets, timers), :mod:`failsafe.mavlink.codec`
-  (pymavlink encoding of every frame the daemon sends, the autopilot-independent decoding);
-* the adapters (this package): what differs between autopilots -- recognising the vehicle,
-  the streams it is asked for, the mapping of its messages into the core's dataclasses
-  (:mod:`failsafe.core.telemetry`, :mod:`failsafe.mavlink.codec`), and turning the machine's generic actions
-  (:class:`~failsafe.core.machine.Override`, :class:`~failsafe.core.machine.SetMode` = "let the companion
-  fly", :class:`~failsafe.core.machine.Disarm`) into that autopilot's frames;
+* the daemon's I/O: :mod:`failsafe.daemon.service` (asyncio, sockets, timers, the DDS transport) around
+  the sans-IO :mod:`failsafe.daemon.policy`; :mod:`failsafe.mavlink.codec` encodes every frame the daemon
+  sends and decodes what all autopilots send alike;
+* the adapters (this package): what differs between autopilots -- recognising the vehicle, the streams
+  it is asked for, the mapping of its messages into the core's records (:mod:`failsafe.core.messages`),
+  and turning the machine's generic actions (:class:`~failsafe.core.machine.Override`,
+  :class:`~failsafe.core.machine.RequestControl` = "let the companion fly",
+  :class:`~failsafe.core.machine.Disarm`) into that autopilot's frames or DDS samples;
 * the maths: :mod:`failsafe.core.machine`, the detectors, the planner and the controllers, which know
   no autopilot.
 
-The machine's mode is generic: :data:`failsafe.core.machine.COMPANION_MODE` while the companion flies
-the vehicle; an adapter reports any other mode of its autopilot as a different number.
+The machine knows no autopilot's modes: an adapter tells it whether the companion flies the vehicle
+(:class:`failsafe.core.messages.Status` ``companion``), and its autopilot's mode number for the log.
 
 Adapters: :mod:`failsafe.adapters.px4_mavlink` (PX4 <= v1.13: SET_ACTUATOR_CONTROL_TARGET in
-OFFBOARD) and :mod:`failsafe.adapters.ardupilot` (ArduCopter with the Lua script
-``failsafe/data/ardupilot/birotor_failsafe.lua``).  A DDS adapter (PX4 >= v1.15, ``direct_actuator``)
-implements the same interface with its own transport for the output stream (README, "The seam").
+OFFBOARD), :mod:`failsafe.adapters.ardupilot` (ArduCopter with the Lua script
+``failsafe/data/ardupilot/birotor_failsafe.lua``) and :mod:`failsafe.adapters.px4_dds` (PX4 >= v1.15,
+``direct_actuator`` over uXRCE-DDS, its output stream on the daemon's DDS transport).
+Adapters do no I/O: they encode and decode.
 """
 
 from __future__ import annotations

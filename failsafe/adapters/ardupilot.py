@@ -18,7 +18,7 @@
 * Engaging: the script engages on the companion's first valid command while the vehicle is armed,
   in any flight mode (it overrides the motor outputs underneath ArduPilot's own controllers), so
   the machine's "let the companion fly" request is no frame at all; the script's STATUSTEXT
-  ``BRF: engaged`` confirms it (reported to the machine as ``COMPANION_MODE``), ``BRF: ... released``
+  ``BRF: engaged`` confirms it (``Status.companion``, whatever ArduCopter's own mode), ``BRF: ... released``
   ends it.  The output stream is the message the script takes: SET_ACTUATOR_CONTROL_TARGET
   (#139), controls 0..3 = ArduPilot motors 1..4 as fractions of full rotor speed, which the script
   applies as MOT_PWM_MIN + f (MOT_PWM_MAX - MOT_PWM_MIN) us with SRV_Channels'
@@ -32,12 +32,10 @@ from __future__ import annotations
 import math
 
 from failsafe.adapters.base import Adapter
-from failsafe.core.machine import COMPANION_MODE
-from failsafe.core.telemetry import ActuatorOutputs, EscStatus
+from failsafe.core.messages import ActuatorOutputs, EscStatus, Imu, Status, Text
 from failsafe.mavlink import dialect as d
-from failsafe.mavlink.codec import Imu, Status, Text, decode_common
+from failsafe.mavlink.codec import decode_common
 
-ARDUCOPTER_MODE_BASE = 1000  # an ArduCopter custom_mode m is reported to the machine as 1000 + m (never COMPANION_MODE)
 SCRIPT_PARAM = "BRF_ENABLE"
 G_M_S2 = 9.80665  # ArduPilot's GRAVITY_MSS: RAW_IMU accel is in mG of it
 ENGAGED_TEXT = "BRF: engaged"
@@ -60,8 +58,7 @@ class ArduPilotAdapter(Adapter):
         return autopilot == d.MAV_AUTOPILOT_ARDUPILOTMEGA
 
     def _status(self, autopilot: int = d.MAV_AUTOPILOT_ARDUPILOTMEGA) -> Status:
-        mode = COMPANION_MODE if self.engaged else ARDUCOPTER_MODE_BASE + self.custom_mode
-        return Status(self.armed, mode, autopilot)
+        return Status(self.armed, self.engaged, self.custom_mode, autopilot)
 
     def decode(self, msg) -> list:
         mid = msg.get_msgId()

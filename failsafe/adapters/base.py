@@ -3,13 +3,26 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+from failsafe.core.events import Event
+
+
+@dataclass(frozen=True)
+class DdsMotors:
+    """One motor command for the DDS transport (PX4 ``ActuatorMotors.control``: 0..1, NaN = stopped), motor
+    i+1 at index i.  An adapter whose output leaves on DDS returns these instead of MAVLink frames."""
+
+    values: tuple[float, ...]
 
 
 class Adapter(ABC):
     """What the daemon needs from one autopilot.  ``codec`` is the daemon's :class:`failsafe.mavlink.codec.Codec`
-    (one MAVLink sequence per link); every method returns frames (bytes) or core objects, never sends."""
+    (one MAVLink sequence per link); every method returns frames (bytes), DDS samples (:class:`DdsMotors`) or
+    core records, and never sends, opens or waits: the daemon's I/O layer owns every transport."""
 
     name: str = "?"
+    transport: str = "mavlink"  # "dds": the output stream leaves on DDS, which the daemon opens for this adapter
 
     def __init__(self, settings):
         self.s = settings  # FailsafeSettings
@@ -21,15 +34,15 @@ class Adapter(ABC):
 
     @abstractmethod
     def decode(self, msg) -> list:
-        """Core objects (telemetry dataclasses, link records) for one MAVLink message; [] if unused."""
+        """Core records (:mod:`failsafe.core.messages`) for one MAVLink message; [] if unused."""
 
     @abstractmethod
     def stream_requests(self, codec) -> list[bytes]:
         """Frames asking the vehicle for every stream the daemon needs beyond its defaults."""
 
     @abstractmethod
-    def output(self, codec, time_usec: int, controls) -> list[bytes]:
-        """Frames of one motor command, motor i+1 at ``controls[i]`` of full rotor speed."""
+    def output(self, codec, time_usec: int, controls) -> list:
+        """One motor command, motor i+1 at ``controls[i]`` of full rotor speed: MAVLink frames or DDS samples."""
 
     @abstractmethod
     def request_control(self, codec) -> list[bytes]:
@@ -42,20 +55,12 @@ class Adapter(ABC):
         """Frames that hand control back (both autopilots take it back when the stream stops)."""
         return []
 
-    # an adapter with its own output transport (px4-dds: DDS) opens it at daemon start, closes it at exit,
-    # and hears the machine's events (which motors are stopped); the MAVLink adapters need none of it
-    def start(self) -> None:  # noqa: B027 - optional hook, a no-op for MAVLink-only adapters
+    def on_event(self, event: Event) -> None:  # noqa: B027 - optional hook: most adapters keep no flight state
+        """The daemon's events as they happen (px4-dds: which motors are stopped)."""
         return None
 
-    def close(self) -> None:  # noqa: B027
-        return None
-
-    def on_event(self, name: str, fields: dict) -> None:  # noqa: B027
-        return None
-
-    def on_param(self, name: str, value: float) -> list[tuple[str, dict]]:
-        """(event name, fields) to log and tell the GCS for a PARAM_VALUE the adapter asked for (a vehicle
-        setting that would defeat the landing); none by default."""
+    def on_param(self, name: str, value: float) -> list[Event]:
+        """Events for a PARAM_VALUE the adapter asked for (a vehicle setting that would defeat the landing)."""
         return []
 
     @abstractmethod

@@ -2,8 +2,8 @@
 
 PX4 since v1.14 ignores SET_ACTUATOR_CONTROL_TARGET; a companion commands single motors through the
 uXRCE-DDS client: ``OffboardControlMode{direct_actuator}`` and ``ActuatorMotors`` in OFFBOARD.  This
-adapter owns that output transport (:class:`failsafe.adapters.dds_transport.Px4DdsTransport`); everything else
-stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX4 v1.16"):
+adapter encodes that output (:class:`~failsafe.adapters.base.DdsMotors`), and the daemon publishes it on its
+DDS transport (:class:`failsafe.daemon.dds.Px4DdsTransport`); everything else stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX4 v1.16"):
 
 * recognition: HEARTBEAT ``autopilot = MAV_AUTOPILOT_PX4`` cannot tell v1.13 from v1.16, so the adapter
   is chosen with ``link.autopilot = "px4-dds"`` / ``--autopilot px4-dds``; AUTOPILOT_VERSION is checked
@@ -22,7 +22,7 @@ stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX
   outputs exactly ``u``.  With f = 1 this is ``(w / w_max)^2``.  The stopped motors of the birotor (the
   machine's ``engaging`` event names them) go as NaN: PX4 outputs its disarmed value, the motor stops
   (a 0.0 would be the armed idle output);
-* ``OffboardControlMode{direct_actuator}`` streams from :meth:`start` (daemon start) at
+* ``OffboardControlMode{direct_actuator}`` streams from the transport's opening (daemon start) at
   ``px4_dds.offboard_rate_hz`` (> 2 Hz), so PX4 may enter OFFBOARD at once when a failure comes;
 * the attitude while engaged (``px4_dds.engaged_attitude = "gyro"``): PX4's HIGHRES_IMU gyros integrated
   from PX4's own attitude at the engagement (:mod:`failsafe.core.gyro_attitude`), in place of ATTITUDE_QUATERNION's
@@ -40,13 +40,12 @@ import math
 from collections import Counter
 from dataclasses import replace
 
-from failsafe.adapters.base import Adapter
+from failsafe.adapters.base import Adapter, DdsMotors
 from failsafe.adapters.px4_mavlink import decode_px4
 from failsafe.core import gyro_attitude
-from failsafe.core.telemetry import Attitude
+from failsafe.core.events import Aborted, Done, Engaging, Event, VehicleConfigChecked, VehicleConfigWarning
+from failsafe.core.messages import Attitude, Imu, SampleClose
 from failsafe.mavlink import dialect as d
-from failsafe.mavlink.codec import Imu, SampleClose
-from failsafe.model.extras import require
 
 PX4_MAIN_MODE_OFFBOARD = 6
 PX4_MAIN_MODE_AUTO, PX4_SUB_MODE_AUTO_LOITER = 4, 3  # px4_custom_mode.h
@@ -64,7 +63,7 @@ def thrust_of_output(u: float, thr_mdl_fac: float) -> float:
 
 class Px4DdsAdapter(Adapter):
     name = "px4-dds"
-    owns_output = True  # the output stream does not go on the MAVLink link
+    transport = "dds"  # the output stream does not go on the MAVLink link
 
     def __init__(self, settings):
         super().__init__(settings)
@@ -74,37 +73,15 @@ class Px4DdsAdapter(Adapter):
                 "link.autopilot = 'px4-dds' needs a [px4_dds] table in the config (failsafe/data/failsafe_px4_dds.toml)"
             )
         self.cfg = cfg
-        self.transport = None
         self.off_motors: frozenset[int] = frozenset()  # 1-based motors sent as NaN while engaged
         self.sent = 0
         self.gyro: gyro_attitude.GyroAttitude | None = None  # the gyro-integrated attitude (engaged_attitude = "gyro")
         self.counters: Counter[str] = Counter()
 
-    # ---- lifecycle (the service calls these) --------------------------------------------------
-    def start(self) -> None:
-        """Open the DDS participant and start OffboardControlMode{direct_actuator} at once."""
-        if self.transport is not None:
-            return
-        require("cyclonedds", "px4-dds", "link.autopilot = 'px4-dds'")
-        from failsafe.adapters.dds_transport import Px4DdsTransport
-
-        c, ln = self.cfg, self.s.link
-        self.transport = Px4DdsTransport(
-            domain_id=c.domain_id, namespace=c.namespace, target_system=ln.vehicle_system_id,
-            source_system=ln.system_id, source_component=ln.component_id, offboard_rate_hz=c.offboard_rate_hz,
-            **({} if c.loopback_only else {"config_xml": None}),
-        )  # fmt: skip
-        self.transport.start_offboard_heartbeat()
-
-    def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-            self.transport = None
-
-    def on_event(self, name: str, fields: dict) -> None:
-        if name == "engaging":
-            self.off_motors = frozenset(int(m) for m in fields.get("off_motors", ()))
-        elif name in ("done", "aborted"):
+    def on_event(self, event: Event) -> None:
+        if isinstance(event, Engaging):
+            self.off_motors = frozenset(int(m) for m in event.off_motors)
+        elif isinstance(event, (Done, Aborted)):
             self.off_motors = frozenset()
 
     @property
@@ -170,7 +147,7 @@ class Px4DdsAdapter(Adapter):
         frames.append(codec.param_request("EKF2_DELAY_MAX"))  # judged in on_param
         return frames
 
-    def on_param(self, name: str, value: float) -> list[tuple[str, dict]]:
+    def on_param(self, name: str, value: float) -> list[Event]:
         """EKF2_DELAY_MAX (ms): EKF2's output predictor turns its attitude correction by the body rate times
         this horizon; past ~pi/2 it corrects the wrong way and the published attitude, velocity and position
         diverge (PX4 PR #28751; measured here: the SITL's 200 ms in the 8-9 rad/s spin crashed every landing)."""
@@ -179,11 +156,10 @@ class Px4DdsAdapter(Adapter):
         c = self.cfg
         phase = c.spin_rate_rad_s * value * 1e-3
         if phase <= c.max_predictor_phase_rad:
-            return [("vehicle_config_checked", {"param": name, "value_ms": value, "phase_rad": round(phase, 3)})]
+            return [VehicleConfigChecked(name, value, round(phase, 3))]
         most = c.max_predictor_phase_rad / c.spin_rate_rad_s * 1e3
-        return [("vehicle_config_warning", {
-            "param": name, "value_ms": value, "phase_rad": round(phase, 3), "allowed_ms": round(most, 1),
-            "text": f"EKF2_DELAY_MAX {value:.0f} ms too long for a {c.spin_rate_rad_s:g} rad/s spin: set <= {most:.0f} ms"})]  # fmt: skip
+        text = f"EKF2_DELAY_MAX {value:.0f} ms too long for a {c.spin_rate_rad_s:g} rad/s spin: set <= {most:.0f} ms"
+        return [VehicleConfigWarning(name, value, round(phase, 3), round(most, 1), text)]
 
     def motor_values(self, controls) -> list[float]:
         """ActuatorMotors values for the core's controls (fractions of full rotor speed), NaN = stopped."""
@@ -196,13 +172,9 @@ class Px4DdsAdapter(Adapter):
                 out.append(thrust_of_output(min(1.0, max(0.0, float(u))), f))
         return out
 
-    def output(self, codec, time_usec: int, controls) -> list[bytes]:
-        if self.transport is None:
-            self.start()
-        self.transport.publish_motors(self.motor_values(controls), timestamp_us=0)
+    def output(self, codec, time_usec: int, controls) -> list:
         self.sent += 1
-        self.counters["actuator_motors_sent"] += 1
-        return []  # nothing on the MAVLink link
+        return [DdsMotors(tuple(self.motor_values(controls)))]  # nothing on the MAVLink link
 
     def request_control(self, codec) -> list[bytes]:
         return [codec.set_mode_px4(PX4_MAIN_MODE_OFFBOARD)]

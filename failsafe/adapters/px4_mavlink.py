@@ -8,7 +8,7 @@ Today's path, and the in-repo SITL's (it speaks as PX4):
   feeds the model detector), ESC_INFO / ESC_STATUS (failure flags, rpm), ACTUATOR_OUTPUT_STATUS
   (the commanded outputs, asked for at 100 Hz), HEARTBEAT (PX4 main mode, armed),
   EXTENDED_SYS_STATE (landed state);
-* engaging: DO_SET_MODE OFFBOARD (main mode 6, the machine's ``COMPANION_MODE``), confirmed by the
+* engaging: DO_SET_MODE OFFBOARD (main mode 6: ``Status.companion``), confirmed by the
   HEARTBEAT or the COMMAND_ACK; the output stream: SET_ACTUATOR_CONTROL_TARGET, group 0, controls
   0..3 = motors 1..4 as fractions of full rotor speed; releasing: the stream stops (PX4's offboard
   loss failsafe takes over).
@@ -19,10 +19,10 @@ from __future__ import annotations
 import math
 
 from failsafe.adapters.base import Adapter
-from failsafe.core.telemetry import ActuatorOutputs, EscInfo, EscStatus
+from failsafe.core.messages import ActuatorOutputs, EscInfo, EscStatus, SampleClose, Status
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import px4_mode_from_custom
-from failsafe.mavlink.codec import SampleClose, Status, decode_common
+from failsafe.mavlink.codec import decode_common
 
 # PX4 obeys SET_ACTUATOR_CONTROL_TARGET in OFFBOARD up to v1.13; v1.14 removed the handler
 # (actuator_controls was replaced by the control allocator's actuator_motors).
@@ -63,7 +63,9 @@ def decode_px4(msg):
         return ActuatorOutputs(msg.time_usec * 1e-6, fr)
     if mid == d.MAVLINK_MSG_ID_HEARTBEAT:
         main, _ = px4_mode_from_custom(int(msg.custom_mode))
-        return Status(bool(msg.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED), main, int(msg.autopilot))
+        return Status(
+            bool(msg.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED), main == PX4_MAIN_MODE_OFFBOARD, main, int(msg.autopilot)
+        )
     return decode_common(msg)
 
 

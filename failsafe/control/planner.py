@@ -50,7 +50,7 @@ def septic(tau: float) -> tuple[float, float, float]:
 
 
 @dataclass(frozen=True)
-class Sample:
+class Setpoint:
     """A point of the plan at time ``t_s``: NED position, velocity, acceleration."""
 
     t_s: float
@@ -379,7 +379,7 @@ class Plan:
     def peak_acceleration_m_s2(self) -> float:
         return max(s.peak_acceleration_m_s2() for s in self.segments)
 
-    def update(self, t_s: float) -> Sample:
+    def update(self, t_s: float) -> Setpoint:
         if t_s <= 0.0:
             pos, vel, acc = self.segments[0].sample(0.0)
         elif t_s >= self.duration_s:
@@ -388,7 +388,7 @@ class Plan:
         else:
             i = bisect.bisect_right(self.starts_s, t_s) - 1
             pos, vel, acc = self.segments[i].sample(t_s - self.starts_s[i])
-        return Sample(t_s, pos, vel, acc)
+        return Setpoint(t_s, pos, vel, acc)
 
 
 def brake_to_rest(pos_ned_m, vel_ned_m_s, *, max_acceleration_m_s2: float, acc_ned_m_s2=(0.0, 0.0, 0.0), floor_down_m=None):

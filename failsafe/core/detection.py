@@ -19,8 +19,8 @@ import re
 from collections import deque
 from dataclasses import dataclass, field
 
+from failsafe.core.messages import ActuatorOutputs, EscInfo, EscStatus
 from failsafe.core.settings import DetectionSettings
-from failsafe.core.telemetry import ActuatorOutputs, EscInfo, EscStatus
 from failsafe.model.units import RAD_S_TO_RPM
 
 STATUSTEXT_RE = re.compile(r"\b(?:motor|esc)\s*#?\s*(\d)\b.*?\b(fail\w*|off|offline|lost|dead)\b", re.IGNORECASE)

@@ -1,13 +1,15 @@
 """The failsafe's state machine (pure: no sockets, no clock of its own).
 
     MONITORING -> ENGAGING -> LANDING -> TOUCHDOWN -> DONE
-                      \\-> ABORTED (vehicle refused OFFBOARD, left it, or disarmed)
+                      \\-> ABORTED (vehicle refused the companion, left it, or disarmed)
+
+(``TRANSITIONS`` holds every edge; each phase change is checked against it.)
 
 * MONITORING: detections are acted on only while the vehicle is armed and flying.
 * ENGAGING: at once, an override with the failed motor and its opposite at 0; the
-  stream goes on every sample.  The request for OFFBOARD goes with the first override and
-  is repeated every ``engage.mode_retry_s`` until the vehicle's HEARTBEAT or a COMMAND_ACK
-  (accepted) confirms the mode.  Every request follows an override in the action list,
+  stream goes on every sample.  The request to let the companion fly (PX4: OFFBOARD) goes
+  with the first override and is repeated every ``engage.mode_retry_s`` until the vehicle's
+  HEARTBEAT or a COMMAND_ACK (accepted) confirms it.  Every request follows an override in the action list,
   and the I/O layer sends the two in one datagram, so that no link can let the request
   overtake the stream it depends on.  The first
   override holds the current position; the landing plan is made from the next sample
@@ -30,12 +32,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 
 from failsafe.control.controllers import make_controller
-from failsafe.control.planner import PlanError
-from failsafe.control.planner import Sample as Setpoint
+from failsafe.control.planner import PlanError, Setpoint
+from failsafe.core import events as ev
 from failsafe.core.detection import Detection
 from failsafe.core.landing import LandingPlan, plan_landing
 from failsafe.core.linkdelay import ArrivalLag
@@ -44,12 +46,9 @@ from failsafe.core.settings import FailsafeSettings
 from failsafe.core.telemetry import Sample
 from failsafe.model.airframe import Airframe
 
-# The machine knows no autopilot: its "mode" is generic.  COMPANION_MODE is the mode in which the
-# companion flies the vehicle; the adapter (failsafe/adapters/) reports its autopilot's state in
-# these terms (PX4: main mode 6 = OFFBOARD itself; ArduPilot: the Lua script engaged) and turns
-# SetMode(COMPANION_MODE) into its autopilot's frames (PX4: DO_SET_MODE OFFBOARD; ArduPilot: none).
-COMPANION_MODE = 6
-PX4_MAIN_MODE_OFFBOARD = COMPANION_MODE  # the name the machine used before the seam
+# The machine knows no autopilot.  The adapter (failsafe/adapters/) tells it whether the companion
+# flies the vehicle now (Status.companion: PX4 in OFFBOARD, the ArduPilot Lua script engaged) and
+# turns RequestControl into its autopilot's frames (PX4: DO_SET_MODE OFFBOARD; ArduPilot: none).
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
 MAV_CMD_DO_SET_MODE = 176
@@ -75,10 +74,8 @@ class Override:
 
 
 @dataclass(frozen=True)
-class SetMode:
-    """Ask the vehicle to let the companion fly (``main_mode`` = COMPANION_MODE); the adapter encodes it."""
-
-    main_mode: int
+class RequestControl:
+    """Ask the vehicle to let the companion fly; the adapter encodes it (PX4: OFFBOARD)."""
 
 
 @dataclass(frozen=True)
@@ -91,12 +88,6 @@ class Release:
     """Stop streaming overrides: control goes back to the autopilot."""
 
     reason: str
-
-
-@dataclass(frozen=True)
-class Event:
-    name: str
-    fields: dict = field(default_factory=dict)
 
 
 EFFECT_WINDOW = 50  # echoes of our commands whose median corrects the effect times (0.5 s at 100 Hz); ours
@@ -124,8 +115,20 @@ class Internals:
 @dataclass
 class VehicleStatus:
     armed: bool = False
-    main_mode: int = 0
+    companion: bool = False  # the companion flies the vehicle (the adapter's reading of its mode)
+    mode: int = 0  # the autopilot's own mode number, for the log
     landed_state: int = 0
+
+
+# Every phase change goes through FailsafeMachine._go, which holds it to this table.
+TRANSITIONS: dict[Phase, frozenset[Phase]] = {
+    Phase.MONITORING: frozenset({Phase.ENGAGING}),
+    Phase.ENGAGING: frozenset({Phase.LANDING, Phase.TOUCHDOWN, Phase.ABORTED}),
+    Phase.LANDING: frozenset({Phase.TOUCHDOWN, Phase.ABORTED}),
+    Phase.TOUCHDOWN: frozenset({Phase.DONE, Phase.ABORTED}),
+    Phase.DONE: frozenset({Phase.MONITORING}),
+    Phase.ABORTED: frozenset({Phase.MONITORING}),
+}
 
 
 class FailsafeMachine:
@@ -147,7 +150,7 @@ class FailsafeMachine:
         self.effect_offset_s = 0.0
         self.controllers = self.design_controllers(self.loop_delay_s)
         self.status = VehicleStatus()
-        self.phase = Phase.MONITORING
+        self.phase = Phase.MONITORING  # then only through _go
         self.last_sample: Sample | None = None
         self._reset_flight()
 
@@ -222,39 +225,45 @@ class FailsafeMachine:
         return self.status.armed and self.status.landed_state != MAV_LANDED_STATE_ON_GROUND
 
     # ---- inputs --------------------------------------------------------------------------
-    def on_status(self, armed: bool, main_mode: int, landed_state: int | None, now_s: float) -> list:
+    def _go(self, phase: Phase) -> None:
+        if phase not in TRANSITIONS[self.phase]:
+            raise RuntimeError(f"phase {self.phase.value} -> {phase.value} is not a transition of the machine")
+        self.phase = phase
+
+    def on_status(self, armed: bool, companion: bool, mode: int, landed_state: int | None, now_s: float) -> list:
+        """HEARTBEAT as the adapter reads it: armed, whether the companion flies the vehicle, the autopilot's mode."""
         was_armed = self.status.armed
         self.status.armed = armed
-        self.status.main_mode = main_mode
+        self.status.companion = companion
+        self.status.mode = mode
         if landed_state is not None:
             self.status.landed_state = landed_state
         acts: list = []
-        if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN) and main_mode == PX4_MAIN_MODE_OFFBOARD:
+        if self.phase in ACTIVE_PHASES and companion:
             self.mode_in_heartbeat = True
-        if self.phase is Phase.ENGAGING and main_mode == PX4_MAIN_MODE_OFFBOARD:
+        if self.phase is Phase.ENGAGING and companion:
             acts += self._confirmed("heartbeat", now_s)
-        elif self.phase in (Phase.LANDING, Phase.TOUCHDOWN) and main_mode != PX4_MAIN_MODE_OFFBOARD and armed:
+        elif self.phase in (Phase.LANDING, Phase.TOUCHDOWN) and not companion and armed:
             grace = self.s.engage.ack_heartbeat_grace_s
             if not self.mode_in_heartbeat and self.confirmed_at is not None and now_s - self.confirmed_at <= grace:
                 # PX4 acked the switch, then sent a HEARTBEAT built from its state before it (measured on
                 # v1.16.1: main mode 4 right after the ACK); handing back here crashed a birotor landing
-                self.status.main_mode = PX4_MAIN_MODE_OFFBOARD
+                self.status.companion = True
                 self.mode_requests += 1
-                acts += [Event("heartbeat_before_mode", {"main_mode": main_mode, "after_ack_s": round(now_s - self.confirmed_at, 3),
-                                                         "action": "asked again"}), SetMode(PX4_MAIN_MODE_OFFBOARD)]  # fmt: skip
+                acts += [ev.HeartbeatBeforeMode(mode, round(now_s - self.confirmed_at, 3), "asked again"), RequestControl()]
             else:
                 acts += self._abort(
-                    f"vehicle left OFFBOARD (main mode {main_mode}) during {self.phase.value}: handing control back"
+                    f"vehicle left the companion's mode (mode {mode}) during {self.phase.value}: handing control back"
                 )
         elif self.phase in (Phase.ENGAGING, Phase.LANDING) and not armed:
             acts += self._abort(f"vehicle disarmed during {self.phase.value}")
         elif self.phase is Phase.TOUCHDOWN and not armed:
-            self.phase = Phase.DONE
-            acts += [Event("done", {"disarmed": True}), Release("landed and disarmed")]
+            self._go(Phase.DONE)
+            acts += [ev.Done(disarmed=True), Release("landed and disarmed")]
         elif self.phase in (Phase.DONE, Phase.ABORTED) and armed and not was_armed:
-            self.phase = Phase.MONITORING
+            self._go(Phase.MONITORING)
             self._reset_flight()
-            acts.append(Event("monitoring", {"reason": "vehicle armed again: new flight"}))
+            acts.append(ev.Monitoring("vehicle armed again: new flight"))
         return acts
 
     def on_outputs(self, time_s: float, fractions) -> None:
@@ -303,22 +312,18 @@ class FailsafeMachine:
     def on_detection(self, det: Detection, now_s: float) -> list:
         if self.phase is Phase.MONITORING:
             if not self._flying():
-                return [Event("detection_ignored", {"motor": det.motor, "source": det.source, "reason": "vehicle not flying"})]
+                return [ev.DetectionIgnored(det.motor, det.source, "vehicle not flying")]
             height = self.height_below_model_min_m()
             if det.source == "model" and height is not None:
-                return [Event("detection_ignored", {
-                    "motor": det.motor, "source": det.source, "height_m": round(height, 3),
-                    "reason": f"{height:.2f} m above the ground, below detection.model.min_height_m "
-                              f"{self.s.detection.model.min_height_m} m (the ground's reaction is not in the model)"})]  # fmt: skip
+                why = (f"{height:.2f} m above the ground, below detection.model.min_height_m "
+                       f"{self.s.detection.model.min_height_m} m (the ground's reaction is not in the model)")  # fmt: skip
+                return [ev.DetectionIgnored(det.motor, det.source, why, height_m=round(height, 3))]
             return self._engage(det, now_s)
-        if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
-            b = self.birotor
-            if det.motor in b.off_motors:
-                return [Event("second_failure_same_axis", {"motor": det.motor, "note": "already off; no change"})]
-            return [Event("second_failure_out_of_scope", {
-                "motor": det.motor, "source": det.source,
-                "note": "a motor of the flying pair failed: outside the birotor method; continuing the best-effort descent",
-            })]  # fmt: skip
+        if self.phase in ACTIVE_PHASES:
+            if det.motor in self.birotor.off_motors:
+                return [ev.SecondFailureSameAxis(det.motor, "already off; no change")]
+            note = "a motor of the flying pair failed: outside the birotor method; continuing the best-effort descent"
+            return [ev.SecondFailureOutOfScope(det.motor, det.source, note)]
         return []
 
     def _engage(self, det: Detection, now_s: float) -> list:
@@ -330,10 +335,8 @@ class FailsafeMachine:
             # the vehicle's own outputs so far stay in its history (what the rotors had before ours act)
             self.predictor.set_failed([det.motor])
         self.own_commands = False
-        self.phase = Phase.ENGAGING
-        acts: list = [
-            Event("detected", {"motor": det.motor, "kind": det.kind, "source": det.source, "time_s": det.time_s, **det.evidence})
-        ]
+        self._go(Phase.ENGAGING)
+        acts: list = [ev.Detected(det.motor, det.kind, det.source, det.time_s, dict(det.evidence))]
         sample = self.last_sample
         if sample is not None:
             self.engage_time_s = sample.time_s
@@ -349,8 +352,8 @@ class FailsafeMachine:
         self.mode_requested_at = None
         self.mode_requests = 0
         acts += self.tick(now_s)  # the first request, behind the first override (one datagram)
-        acts.append(Event("engaging", {"off_motors": list(self.birotor.off_motors), "flying_motors": [self.birotor.plus_motor, self.birotor.minus_motor],
-                                       "controller": self.s.control.controller}))  # fmt: skip
+        b = self.birotor
+        acts.append(ev.Engaging(list(b.off_motors), [b.plus_motor, b.minus_motor], self.s.control.controller))
         return acts
 
     def on_sample(self, sample: Sample, now_s: float, real: bool = True) -> list:
@@ -360,9 +363,7 @@ class FailsafeMachine:
         self.last_sample = sample
         if self.blind and real:
             self.blind = False
-            acts_blind = [
-                Event("telemetry_resumed", {"time_s": sample.time_s, "controller_reset": False, "flown_on": "state prediction"})
-            ]
+            acts_blind = [ev.TelemetryResumed(sample.time_s, False, flown_on="state prediction")]
         else:
             acts_blind = []
         acts: list = []
@@ -375,10 +376,10 @@ class FailsafeMachine:
                 self.controller.reset()
             if self.predictor is not None:
                 self.predictor.reset()  # the safe descent's commands are not in its history
-            acts.append(Event("telemetry_resumed", {"time_s": sample.time_s, "controller_reset": self.controller is not None}))
+            acts.append(ev.TelemetryResumed(sample.time_s, self.controller is not None))
         acts += acts_blind
         if self.phase in (Phase.ENGAGING, Phase.LANDING) and self.engage_time_s is None:
-            # the first sample since the engagement (a restarted daemon can engage, and have OFFBOARD acked,
+            # the first sample since the engagement (a restarted daemon can engage, and have its request acked,
             # before its first sample: it then plans from the next one all the same)
             self.engage_time_s = sample.time_s
             self.engage_pos_ned_m = sample.state.pos_ned_m
@@ -400,8 +401,8 @@ class FailsafeMachine:
         if self.phase is Phase.TOUCHDOWN:
             controls = self._ramp(sample)
             if controls is None:
-                self.phase = Phase.DONE
-                acts += [Override(sample.time_usec, (0.0, 0.0, 0.0, 0.0)), Disarm(), Event("done", {"time_s": sample.time_s}),
+                self._go(Phase.DONE)
+                acts += [Override(sample.time_usec, (0.0, 0.0, 0.0, 0.0)), Disarm(), ev.Done(time_s=sample.time_s),
                          Release("landed: motors stopped, disarm sent")]  # fmt: skip
             else:
                 self.last_controls = controls
@@ -410,7 +411,7 @@ class FailsafeMachine:
 
     def tick(self, now_s: float) -> list:
         """The engagement handshake's clock (wall ``now_s``); called every sample and every
-        stream period: the OFFBOARD request, first at once (with the first override), then
+        stream period: the request to fly the vehicle, first at once (with the first override), then
         every ``mode_retry_s`` until confirmed.  The I/O layer sends each request in one
         datagram behind an override (this sample's, or the last one again)."""
         if self.phase is not Phase.ENGAGING or self.engaged_at is None:
@@ -419,48 +420,47 @@ class FailsafeMachine:
         if self.mode_requests > 0 and now_s - self.mode_requested_at < e.mode_retry_s:
             return []
         if self.mode_requests >= e.mode_retries:
-            return self._abort(f"vehicle did not enter OFFBOARD after {self.mode_requests} requests "
+            return self._abort(f"vehicle did not let the companion fly after {self.mode_requests} requests "
                                f"over {now_s - self.engaged_at:.2f} s")  # fmt: skip
         self.mode_requests += 1
         self.mode_requested_at = now_s
-        acts: list = [SetMode(PX4_MAIN_MODE_OFFBOARD)]
+        acts: list = [RequestControl()]
         if self.mode_requests > 1:
-            acts.append(Event("offboard_retry", {"requests": self.mode_requests}))
+            acts.append(ev.ControlRetry(self.mode_requests))
         return acts
 
     def on_ack(self, command: int, result: int, now_s: float) -> list:
-        """A COMMAND_ACK: an accepted DO_SET_MODE (we only ever ask for OFFBOARD) confirms the mode."""
+        """A COMMAND_ACK: an accepted DO_SET_MODE (the only command that asks to fly the vehicle) confirms it."""
         if self.phase is not Phase.ENGAGING or command != MAV_CMD_DO_SET_MODE:
             return []
         if result == MAV_RESULT_ACCEPTED:
             return self._confirmed("command_ack", now_s)
-        return [Event("offboard_refused", {"result": result, "requests": self.mode_requests, "action": "asking again"})]
+        return [ev.ControlRefused(result, self.mode_requests, "asking again")]
 
     def _confirmed(self, by: str, now_s: float) -> list:
-        self.phase = Phase.LANDING
+        self._go(Phase.LANDING)
         self.confirmed_at = now_s
-        self.status.main_mode = PX4_MAIN_MODE_OFFBOARD  # an ACK confirms it before the next HEARTBEAT shows it
+        self.status.companion = True  # an ACK confirms it before the next HEARTBEAT shows it
         ms = None if self.engaged_at is None else round((now_s - self.engaged_at) * 1e3, 1)
-        return [Event("offboard_confirmed", {"mode_requests": self.mode_requests, "by": by, "engage_time_ms": ms})]
+        return [ev.ControlConfirmed(self.mode_requests, by, ms)]
 
     def on_blind(self, age_s: float) -> list:
         """Telemetry stopped for ``age_s`` (wall) but the loop goes on, on the state prediction
         (control.predict_state, up to telemetry.model_predict_max_s): said once per gap."""
-        if self.phase not in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN) or self.blind:
+        if self.phase not in ACTIVE_PHASES or self.blind:
             return []
         self.blind = True
-        return [Event("telemetry_stale", {"age_s": round(age_s, 3), "action": "state prediction",
-                                          "for_at_most_s": self.s.telemetry.model_predict_max_s})]  # fmt: skip
+        return [ev.TelemetryStale(round(age_s, 3), "state prediction", for_at_most_s=self.s.telemetry.model_predict_max_s)]
 
     def on_stale(self, age_s: float, now_s: float) -> list:
         """Telemetry stopped for ``age_s`` (wall): hold the safe descent thrust."""
-        if self.phase not in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
+        if self.phase not in ACTIVE_PHASES:
             return []
         acts: list = []
         if not self.stale:
             self.stale = True
-            acts.append(Event("telemetry_stale", {"age_s": round(age_s, 3), "action": "safe descent thrust",
-                                                  "thrust_fraction_of_weight": self.s.control.safe_descent_thrust_fraction}))  # fmt: skip
+            fraction = self.s.control.safe_descent_thrust_fraction
+            acts.append(ev.TelemetryStale(round(age_s, 3), "safe descent thrust", thrust_fraction_of_weight=fraction))
         controls = self.safe_descent_controls()
         self.last_controls = controls
         last = self.last_sample.time_usec if self.last_sample else 0
@@ -469,16 +469,16 @@ class FailsafeMachine:
 
     def shutdown(self, reason: str) -> list:
         """The daemon is stopping: say what is handed back."""
-        if self.phase in (Phase.ENGAGING, Phase.LANDING, Phase.TOUCHDOWN):
+        if self.phase in ACTIVE_PHASES:
             b = self.birotor
             return self._abort(f"{reason} during {self.phase.value}: handing control back to the autopilot "
                                f"(motors {b.off_motors[0]} and {b.off_motors[1]} off, the vehicle is a spinning birotor)")  # fmt: skip
-        return [Event("shutdown", {"reason": reason, "phase": self.phase.value})]
+        return [ev.Shutdown(reason, self.phase.value)]
 
     # ---- internals ------------------------------------------------------------------------
     def _abort(self, why: str) -> list:
-        self.phase = Phase.ABORTED
-        return [Event("aborted", {"reason": why}), Release(why)]
+        self._go(Phase.ABORTED)
+        return [ev.Aborted(why), Release(why)]
 
     def _make_plan(self, sample: Sample) -> list:
         st = sample.state
@@ -489,17 +489,15 @@ class FailsafeMachine:
             fallback = dataclasses.replace(self.s.planning, path="line", site="below", duration_s=0.0)
             self.landing = plan_landing(fallback, st.pos_ned_m, st.vel_ned_m_s, self.airframe.landing_gear_height_m)
             self.engage_time_s = sample.time_s
-            return [Event("plan_fallback", {"error": str(exc)})]
+            return [ev.PlanFallback(str(exc))]
         self.engage_time_s = sample.time_s
         lp = self.landing
         acts = []
         if lp.brake_s > 0.0:
-            acts.append(Event("brakes_first", {"brake_s": round(lp.brake_s, 2), "within_bound": lp.brake_within_bound,
-                                               "speed_m_s": round(math.hypot(*st.vel_ned_m_s), 2)}))  # fmt: skip
-        return acts + [Event("planned", {"site_ned_m": [round(v, 3) for v in lp.site_ned_m], "duration_s": round(lp.plan.duration_s, 2),
-                                  "descent_start_s": round(lp.descent_start_s, 2), "segments": len(lp.plan.segments),
-                                  "start_pos_ned_m": [round(v, 3) for v in st.pos_ned_m],
-                                  "start_vel_ned_m_s": [round(v, 3) for v in st.vel_ned_m_s]})]  # fmt: skip
+            acts.append(ev.BrakesFirst(round(lp.brake_s, 2), lp.brake_within_bound, round(math.hypot(*st.vel_ned_m_s), 2)))
+        r3 = lambda v: [round(c, 3) for c in v]  # noqa: E731
+        return acts + [ev.Planned(r3(lp.site_ned_m), round(lp.plan.duration_s, 2), round(lp.descent_start_s, 2), len(lp.plan.segments),
+                                  r3(st.pos_ned_m), r3(st.vel_ned_m_s))]  # fmt: skip
 
     def _setpoint(self, sample: Sample) -> Setpoint:
         if self.landing is None:
@@ -599,13 +597,12 @@ class FailsafeMachine:
         spin_stopped = (td.spin_stop_fraction > 0.0 and pushing and st.pos_ned_m[2] >= lp.contact_down_m - td.spin_stop_height_m
                         and spin < td.spin_stop_fraction * self.spin_peak_rad_s)  # fmt: skip
         if on_ground or settled or stalled or spin_stopped:
-            self.phase = Phase.TOUCHDOWN
+            self._go(Phase.TOUCHDOWN)
             self.touchdown_time_s = sample.time_s
             self.ramp_from = self.last_controls
-            return [Event("touchdown", {"time_s": sample.time_s, "pos_ned_m": [round(v, 3) for v in st.pos_ned_m],
-                                        "vertical_speed_m_s": round(st.vel_ned_m_s[2], 3),
-                                        "by": "landed_state" if on_ground else "position" if settled else "contact_height" if stalled else "spin_stopped",
-                                        "spin_rad_s": round(spin, 2), "spin_peak_rad_s": round(self.spin_peak_rad_s, 2)})]  # fmt: skip
+            by = "landed_state" if on_ground else "position" if settled else "contact_height" if stalled else "spin_stopped"
+            return [ev.Touchdown(sample.time_s, [round(v, 3) for v in st.pos_ned_m], round(st.vel_ned_m_s[2], 3), by,
+                                 round(spin, 2), round(self.spin_peak_rad_s, 2))]  # fmt: skip
         return []
 
     def _ramp(self, sample: Sample):

@@ -1,7 +1,7 @@
-"""Telemetry as the daemon's pure core sees it, and the state assembler.
+"""The controller's samples, assembled from the telemetry records, and their dead reckoning.
 
-The link layer decodes MAVLink into these dataclasses (SI units, NED/FRD, times in
-seconds of the vehicle's clock).  :class:`StateAssembler` turns the attitude and
+The link layer decodes MAVLink into the records of :mod:`failsafe.core.messages` (SI units,
+NED/FRD, times in seconds of the vehicle's clock).  :class:`StateAssembler` turns the attitude and
 position streams into controller samples, and drops what it cannot trust: samples
 that are non-finite or out of range, out of order, duplicated, or too far apart in
 time to belong together (stale).  Every drop is counted.
@@ -14,45 +14,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 from failsafe.control.controllers.base import VehicleState
+from failsafe.core.messages import Attitude, Position
 from failsafe.model.rotation import quat_from_rotvec, quat_multiply
-
-
-@dataclass(frozen=True)
-class Attitude:
-    time_s: float
-    quat_wxyz: tuple[float, float, float, float]
-    omega_frd_rad_s: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class Position:
-    time_s: float
-    pos_ned_m: tuple[float, float, float]
-    vel_ned_m_s: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class EscInfo:
-    time_s: float
-    first_index: int
-    online_mask: int
-    failure_flags: tuple[int, ...]
-
-
-@dataclass(frozen=True)
-class EscStatus:
-    time_s: float
-    first_index: int
-    rpm: tuple[int, ...]
-    current_a: tuple[float, ...]
-
-
-@dataclass(frozen=True)
-class ActuatorOutputs:
-    """Commanded motor outputs, motor i+1 at ``fractions[i]`` of full speed."""
-
-    time_s: float
-    fractions: tuple[float, ...]
 
 
 @dataclass(frozen=True)

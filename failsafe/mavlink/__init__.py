@@ -159,3 +159,24 @@ def parse_host_port(text: str, what: str, *, allow_zero: bool = False) -> tuple[
     if not lo <= port <= 65535:
         raise ValueError(f"{what} = {text!r}: port {port} is out of range (allowed: {lo}..65535)")
     return host, port
+
+
+class ConnectError(ValueError):
+    """A bad --connect URL."""
+
+
+def parse_connect(url: str) -> tuple[str, str, int]:
+    """``udpin://HOST:PORT`` (listen) or ``udpout://HOST:PORT`` (send to the vehicle) -> (scheme, host, port)."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in ("udpin", "udpout"):
+        raise ConnectError(f"--connect = {url!r} is not allowed (allowed: udpin://HOST:PORT or udpout://HOST:PORT)")
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise ConnectError(f"--connect = {url!r} has no HOST:PORT (allowed: e.g. udpin://0.0.0.0:14540)")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConnectError(f"--connect = {url!r}: port {port_text!r} is not a number (allowed: 1..65535)") from None
+    if not 1 <= port <= 65535:
+        raise ConnectError(f"--connect = {url!r}: port {port} is out of range (allowed: 1..65535)")
+    return scheme, host, port

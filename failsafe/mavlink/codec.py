@@ -1,83 +1,17 @@
-"""The boundary between MAVLink and the daemon's core: decode to SI dataclasses, encode commands.
+"""The boundary between MAVLink and the daemon's core: decode to its records, encode its commands.
 
 Units and frames are converted here, once: milliseconds and microseconds to seconds,
-STATUSTEXT bytes to text.  What differs between autopilots (their modes, their output and
-IMU messages) is decoded by the adapters (:mod:`failsafe.adapters`), with this module's
-records.  Nothing outside this module, the adapters and :mod:`failsafe.daemon.service` touches
-pymavlink.
+STATUSTEXT bytes to text, into the records of :mod:`failsafe.core.messages`.  What differs
+between autopilots (their modes, their output and IMU messages) is decoded by the adapters
+(:mod:`failsafe.adapters`).  Only the wire (:mod:`failsafe.mavlink`), the adapters and the
+daemon touch pymavlink.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from failsafe.core.telemetry import Attitude, Position
+from failsafe.core.messages import Ack, Attitude, AutopilotVersion, Landed, ParamValue, Position, Text, TimesyncReply
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder
-
-
-@dataclass(frozen=True)
-class Status:
-    armed: bool
-    main_mode: int
-    autopilot: int = d.MAV_AUTOPILOT_PX4  # HEARTBEAT.autopilot (MAV_AUTOPILOT)
-
-
-@dataclass(frozen=True)
-class Landed:
-    landed_state: int
-
-
-@dataclass(frozen=True)
-class Text:
-    severity: int
-    text: str
-
-
-@dataclass(frozen=True)
-class SampleClose:
-    """HIGHRES_IMU: the SITL sends it last in each sample, so it closes the sample."""
-
-    time_s: float
-    time_usec: int
-    gyro_frd_rad_s: tuple[float, float, float] | None = None  # for the model detector
-    specific_force_frd_m_s2: tuple[float, float, float] | None = None
-
-
-@dataclass(frozen=True)
-class AutopilotVersion:
-    flight_sw_version: int  # PX4: major << 24 | minor << 16 | patch << 8 | FIRMWARE_VERSION_TYPE
-
-
-@dataclass(frozen=True)
-class Imu:
-    """An IMU sample for the model detector only (it closes no controller sample): ArduPilot's
-    RAW_IMU / SCALED_IMU, converted to SI, FRD, on the vehicle's boot clock."""
-
-    time_s: float
-    gyro_frd_rad_s: tuple[float, float, float]
-    specific_force_frd_m_s2: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class ParamValue:
-    """PARAM_VALUE: one autopilot parameter (as the float MAVLink carries it)."""
-
-    name: str
-    value: float
-
-
-@dataclass(frozen=True)
-class TimesyncReply:
-    """A TIMESYNC answer (``tc1`` != 0): ``ts1`` is the stamp of the request it answers."""
-
-    ts1: int
-
-
-@dataclass(frozen=True)
-class Ack:
-    command: int
-    result: int
 
 
 def _f(v) -> float:

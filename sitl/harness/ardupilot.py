@@ -763,7 +763,7 @@ def fly_failure(
         out["script_texts"] = texts[-4:]
         ab = daemon.first("aborted")
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
-        conf = daemon.first("offboard_confirmed")
+        conf = daemon.first("control_confirmed")
         out["engage_confirmed_ms"] = None if conf is None else conf[1].get("engage_time_ms")
         time.sleep(1.0)  # at rest: the daemon is done, the motors are stopped
         st = sitl.truth()

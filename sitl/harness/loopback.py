@@ -476,7 +476,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
             for e in tail.poll():
                 if e["event"] == "planned" and relay is not None and lb.link.blackout_s > 0 and blackout_at is None:
                     blackout_at = time.monotonic() + lb.link.blackout_after_plan_s
-                if e["event"] in ("detected", "engaging", "planned", "offboard_confirmed", "touchdown", "done", "aborted",
+                if e["event"] in ("detected", "engaging", "planned", "control_confirmed", "touchdown", "done", "aborted",
                                   "second_failure_out_of_scope", "telemetry_stale", "plan_fallback"):  # fmt: skip
                     extra = {k: e[k] for k in ("motor", "source", "duration_s", "vertical_speed_m_s", "reason") if k in e}
                     progress(f"  t={e.get('sim_time_s') or 0:7.2f} s  {e['event']:<20} {extra if extra else ''}")

@@ -506,8 +506,8 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
             out["daemon_done"] = False
         ab = daemon.first("aborted")
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
-        conf = daemon.first("offboard_confirmed")
-        out["offboard_confirmed"] = None if conf is None else conf[1]
+        conf = daemon.first("control_confirmed")
+        out["control_confirmed"] = None if conf is None else conf[1]
         vc = daemon.first("vehicle_config_warning") or daemon.first("vehicle_config_checked")
         out["vehicle_config"] = None if vc is None else vc[1]  # the daemon's EKF2_DELAY_MAX check
         from sitl.harness.ardupilot import landing_accepted, rest_tilt_deg

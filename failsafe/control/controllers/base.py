@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from failsafe.control.planner import Sample
+from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import Airframe, Birotor, arm_inertia  # noqa: F401 - arm_inertia re-exported
 from failsafe.model.rotation import quat_to_rotmat
 
@@ -47,7 +47,7 @@ class ControlOutput:
     acc_cmd_ned_m_s2: tuple[float, float, float]  # the position loop's desired acceleration
 
 
-def check_finite(state: VehicleState, setpoint: Sample, t_s: float) -> None:
+def check_finite(state: VehicleState, setpoint: Setpoint, t_s: float) -> None:
     # fast path: a sum of the inputs is finite only if every input is (a NaN or an
     # infinity propagates); when it is not, the full check below names the field (a sum
     # that merely overflows passes it)
@@ -61,7 +61,7 @@ def check_finite(state: VehicleState, setpoint: Sample, t_s: float) -> None:
         raise NonFiniteInput("state.quat_wxyz (norm)", n)
 
 
-def _check_finite_fields(state: VehicleState, setpoint: Sample, t_s: float) -> None:
+def _check_finite_fields(state: VehicleState, setpoint: Setpoint, t_s: float) -> None:
     if not math.isfinite(t_s):
         raise NonFiniteInput("t_s", t_s)
     for name in ("pos_ned_m", "vel_ned_m_s", "quat_wxyz", "omega_frd_rad_s"):
@@ -93,7 +93,7 @@ class PositionPid:
     def reset(self) -> None:
         self.integral_m_s = [0.0, 0.0, 0.0]
 
-    def update(self, state: VehicleState, setpoint: Sample, freeze: bool) -> tuple[float, float, float]:
+    def update(self, state: VehicleState, setpoint: Setpoint, freeze: bool) -> tuple[float, float, float]:
         mu = []
         for i in range(3):
             e = setpoint.pos_ned_m[i] - state.pos_ned_m[i]

@@ -28,7 +28,7 @@ from failsafe.control.controllers.base import (
     birotor_motor_speeds,
     check_finite,
 )
-from failsafe.control.planner import Sample
+from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import Airframe, Birotor
 from failsafe.model.rotation import euler_from_rotmat
 from failsafe.model.specs import spec
@@ -137,7 +137,7 @@ class PaperPid:
         self.att_integral = 0.0
         self.saturated = False
 
-    def update(self, t_s: float, state: VehicleState, setpoint: Sample) -> ControlOutput:
+    def update(self, t_s: float, state: VehicleState, setpoint: Setpoint) -> ControlOutput:
         check_finite(state, setpoint, t_s)
         g = self.gains
         m = self.airframe.mass_kg

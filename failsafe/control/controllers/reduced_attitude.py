@@ -38,7 +38,7 @@ from failsafe.control.controllers.base import (
     check_finite,
 )
 from failsafe.control.design import design
-from failsafe.control.planner import Sample
+from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import Airframe, Birotor
 from failsafe.model.specs import spec
 
@@ -133,7 +133,7 @@ class ReducedAttitude:
             zz = self.cos_max_tilt
         return zx, zy, zz, norm
 
-    def update(self, t_s: float, state: VehicleState, setpoint: Sample) -> ControlOutput:
+    def update(self, t_s: float, state: VehicleState, setpoint: Setpoint) -> ControlOutput:
         check_finite(state, setpoint, t_s)
         m = self.airframe.mass_kg
         ra, wa = arm_frame(state.quat_wxyz, state.omega_frd_rad_s, self.birotor.arm_angle_rad)

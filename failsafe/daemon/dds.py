@@ -1,4 +1,4 @@
-"""PX4 v1.16 uXRCE-DDS transport (Cyclone DDS) for the future PX4 DDS adapter of the daemon.
+"""The daemon's second transport: PX4 v1.15+ uXRCE-DDS (Cyclone DDS, the ``px4-dds`` extra).
 
 It talks to PX4 through the Micro XRCE-DDS agent (``MicroXRCEAgent udp4 -p 8888`` on the companion):
 
@@ -14,7 +14,8 @@ It talks to PX4 through the Micro XRCE-DDS agent (``MicroXRCEAgent udp4 -p 8888`
 ``<ns>`` is ``""`` for PX4 instance 0 and ``"px4_N/"`` for ``px4 -i N`` (``rcS``: ``uxrce_dds_client
 start -n px4_N``); the DDS domain is PX4's ``UXRCE_DDS_DOM_ID`` (``ROS_DOMAIN_ID`` in SITL).
 
-No daemon integration and no MAVLink here: the autopilot seam (issue 9) will wrap this.  Every write
+The daemon's service opens it when its adapter is ``px4-dds`` (:mod:`failsafe.adapters.px4_dds`,
+which encodes the commands) and publishes what the adapter returns.  No MAVLink here.  Every write
 and read is wall-clock free: timestamps are the caller's (PX4 re-stamps what it receives from the
 agent with its own clock, through the client's time sync).
 """
@@ -32,7 +33,7 @@ from cyclonedds.pub import DataWriter
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 
-from failsafe.adapters.dds_types import (
+from failsafe.daemon.dds_types import (
     TOPICS_IN,
     TOPICS_OUT,
     ActuatorMotors,
