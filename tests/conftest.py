@@ -5,6 +5,9 @@ import pytest
 from failsafe.model.airframe import load_airframe
 from failsafe.model.resources import data_dir
 
+from .daemon_proc import DaemonProcess, Vehicle
+from .sitl_proc import free_udp_port
+
 ROOT = Path(__file__).resolve().parents[1]
 FAILSAFE_DATA = data_dir("failsafe")  # the daemon's shipped defaults (failsafe/data/)
 SITL_DATA = data_dir("sitl")  # the SITL's config, scenarios and starts (sitl/data/)
@@ -18,3 +21,41 @@ def paper_airframe():
 @pytest.fixture(scope="session")
 def paper_x_airframe():
     return load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    """The real daemon on a free port and a healthy vehicle it has found; both always torn down."""
+    port = free_udp_port()
+    proc = DaemonProcess(port, tmp_path / "x.tlog")
+    vehicle = None
+    try:
+        proc.start()
+        vehicle = Vehicle(port)
+        vehicle.take_off(proc)
+        yield proc, vehicle
+    finally:
+        proc.stop()
+        if vehicle is not None:
+            vehicle.close()
+
+
+@pytest.fixture(scope="module")
+def mavsdk_system(px4):
+    """One MAVSDK client for the module's real PX4 (its ``px4`` fixture): PX4's onboard link answers the first peer
+    that talked to it."""
+    import asyncio
+
+    from mavsdk import log_subscribe
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+    log_subscribe(lambda level, msg, file, line: True)
+
+    async def connect():
+        drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        await drone.add_any_connection(px4.mavlink_url)
+        return drone, await drone.first_autopilot(timeout_s=30.0)
+
+    drone, system = asyncio.run(connect())
+    assert system is not None, "MAVSDK did not discover PX4"
+    yield system

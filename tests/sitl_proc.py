@@ -16,7 +16,9 @@ import threading
 import time
 from pathlib import Path
 
-from .conftest import SITL_DATA
+from failsafe.model.resources import data_dir
+
+SITL_DATA = data_dir("sitl")
 
 ROOT = Path(__file__).resolve().parents[1]
 SITL_CONFIG = SITL_DATA / "sitl.toml"

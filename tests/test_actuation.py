@@ -137,6 +137,15 @@ def test_failure_transient_with_motor_lag_lands(tau_s, reaction_s, max_loss_m):
 finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)
 
 
+_THRUST_TEST_CONTROLLERS: dict = {}
+
+
+def _controller_for_thrust_test(airframe):
+    if airframe.name not in _THRUST_TEST_CONTROLLERS:
+        _THRUST_TEST_CONTROLLERS[airframe.name] = make_controller("reduced_attitude", airframe, 2, GAINS, 0.01, 0.02)
+    return _THRUST_TEST_CONTROLLERS[airframe.name]
+
+
 @settings(max_examples=300, deadline=None)
 @given(
     q=st.tuples(*[st.floats(min_value=-1.0, max_value=1.0)] * 4).filter(lambda v: sum(c * c for c in v) > 0.1),
@@ -152,8 +161,9 @@ def test_thrust_never_rises_with_a_downward_demand(paper_x_airframe, q, omega, e
     state = VehicleState((0.0, 0.0, -5.0), vel_ned_m_s, quat, omega)
     sp = (tuple(p + e for p, e in zip(state.pos_ned_m, err_ned_m)), (0.0, 0.0, 0.0))
     thrusts = []
+    c = _controller_for_thrust_test(paper_x_airframe)  # the LQR design once: each example starts from reset()
     for acc_down in (0.0, extra_down_m_s2):
-        c = make_controller("reduced_attitude", paper_x_airframe, 2, GAINS, 0.01, 0.02)
+        c.reset()
         out = c.update(0.0, state, Setpoint(0.0, sp[0], sp[1], (0.0, 0.0, acc_down)))
         assert all(math.isfinite(w) and 0.0 <= w <= paper_x_airframe.motor_speed_max_rad_s for w in out.motor_speed_cmd_rad_s)
         thrusts.append(out.thrust_cmd_n)

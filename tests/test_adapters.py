@@ -23,8 +23,8 @@ from failsafe.mavlink.codec import Codec
 from failsafe.model.specs import ConfigError
 
 from .conftest import FAILSAFE_DATA
+from .daemon_proc import DaemonProcess
 from .sitl_proc import free_udp_port
-from .test_daemon_input import DaemonProcess
 
 SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
 AP_SETTINGS = load_settings(FAILSAFE_DATA / "failsafe_ardupilot.toml")

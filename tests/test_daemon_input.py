@@ -1,11 +1,12 @@
-"""Bad input to the real ``failsafe run`` and ``failsafe inject`` processes.
+"""Bad input to ``failsafe run`` and ``failsafe inject``.
 
-The daemon runs as a subprocess listening on a free loopback port; this file plays
-the vehicle (system 1, component 1) with frames of the project's dialect:
+This file plays the vehicle (system 1, component 1) with frames of the project's dialect,
+against the daemon's sans-IO policy (fast, every case) and against the real process on a
+free loopback port (the same test bodies, fewer cases: the socket's wiring):
 
-* 100,000 fuzzed datagrams while a healthy vehicle flies: nothing engages, every
-  bad frame is counted exactly as ``parse_datagram`` counts it, and a real ESC
-  failure flag afterwards still gets an override at once;
+* 100,000 fuzzed datagrams while a healthy vehicle flies (10,000 through the real socket):
+  nothing engages, every bad frame is counted exactly as ``parse_datagram`` counts it, and a
+  real ESC failure flag afterwards still gets an override at once;
 * hostile but well-formed telemetry (non-finite values, foreign sources, replayed
   and duplicated timestamps, absurd values) is dropped and counted, never engages;
 * a bad config, a bad ``--connect`` URL and bad ``failsafe inject`` arguments stop
@@ -22,7 +23,6 @@ from __future__ import annotations
 import collections
 import json
 import math
-import os
 import random
 import re
 import socket
@@ -32,292 +32,32 @@ import sys
 import threading
 import time
 import tomllib
-from pathlib import Path
 
 import pytest
 import tomli_w
 
 from failsafe.core.settings import load_settings
 from failsafe.daemon.tlog import read_tlog
-from failsafe.mavlink import PX4_AUTO_SUB_MODE, PX4_MAIN_MODE, dialect, new_encoder, new_parser, parse_datagram, px4_custom_mode
-from failsafe.model.airframe import load_airframe
+from failsafe.mavlink import new_encoder, new_parser, parse_datagram
 
-from .conftest import FAILSAFE_DATA
+from .daemon_proc import (
+    DAEMON_CONFIG,
+    DAEMON_ID,
+    HANDLED,
+    VEHICLE,
+    CoreLink,
+    Telemetry,
+    Vehicle,
+    assert_never_engaged,
+    d,
+    udp_socket_stats,
+    wait_queue_below,
+)
 from .sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
 
-d = dialect
-DAEMON_CONFIG = FAILSAFE_DATA / "failsafe.toml"
-AIRFRAME = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")  # the shipped config's airframe
-VEHICLE = (1, 1)
-DAEMON_ID = (1, 191)
-HOLD = px4_custom_mode(PX4_MAIN_MODE["AUTO"], PX4_AUTO_SUB_MODE["LOITER"])
-HOVER_FRACTION = AIRFRAME.hover_motor_speed_quad_rad_s / AIRFRAME.motor_speed_max_rad_s
-HOVER_RPM = round(AIRFRAME.hover_motor_speed_quad_rad_s * 60.0 / (2.0 * math.pi))
-# the daemon acts on these; a fuzzed frame of one of them from the vehicle would be a real input
-HANDLED = {
-    d.MAVLINK_MSG_ID_HEARTBEAT,
-    d.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    d.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-    d.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-    d.MAVLINK_MSG_ID_HIGHRES_IMU,
-    d.MAVLINK_MSG_ID_ESC_INFO,
-    d.MAVLINK_MSG_ID_ESC_STATUS,
-    d.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS,
-    d.MAVLINK_MSG_ID_STATUSTEXT,
-    d.MAVLINK_MSG_ID_COMMAND_ACK,
-}
-ENGAGED = ("detected", "engaging", "first_override")
-
-
-# ---- the daemon process --------------------------------------------------------------------------
-class DaemonProcess(SitlProcess):
-    """``failsafe run`` in a subprocess with its JSON event log captured.
-
-    Reuses :class:`SitlProcess`'s log reader, ``wait_for`` and ``stop`` (SIGTERM, then
-    SIGKILL of the process group): only the command line and the ready line differ.
-    """
-
-    def __init__(self, port: int, tlog, config=DAEMON_CONFIG):
-        super().__init__(onboard_remote=1, gcs_remote=1)
-        self.port = port
-        self.cmd = [sys.executable, "-m", "failsafe", "run", "--config", str(config),
-                    "--connect", f"udpin://127.0.0.1:{port}", "--log-format", "json", "--tlog", str(tlog)]  # fmt: skip
-        self._reader_thread: threading.Thread | None = None
-
-    def start(self, timeout: float = 30.0) -> DaemonProcess:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            self.cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
-        )
-        self._reader_thread = threading.Thread(target=self._reader, daemon=True)
-        self._reader_thread.start()
-        self.wait_for(r'"event": "started"', timeout)
-        return self
-
-    def stop(self, timeout: float = 10.0) -> int | None:
-        rc = super().stop(timeout)
-        if self._reader_thread is not None:
-            self._reader_thread.join(5.0)  # every line the process wrote is in self.lines
-        return rc
-
-    def events(self, name: str | None = None) -> list[dict]:
-        with self._cond:
-            lines = list(self.lines)
-        out = []
-        for line in lines:
-            if line.startswith("{"):
-                ev = json.loads(line)
-                if name is None or ev["event"] == name:
-                    out.append(ev)
-        return out
-
-    def wait_event(self, name: str, pred=lambda ev: True, timeout: float = 5.0, after: int = 0) -> dict:
-        """The first ``name`` event (from the ``after``-th on) that satisfies ``pred``, waiting up to ``timeout`` s."""
-        end = time.monotonic() + timeout
-        while True:
-            for ev in self.events(name)[after:]:
-                if pred(ev):
-                    return ev
-            assert self.proc.poll() is None, f"the daemon exited ({self.proc.returncode}):\n{self.log_text()[-3000:]}"
-            if time.monotonic() > end:
-                raise AssertionError(f"no {name!r} event within {timeout} s; log tail:\n{self.log_text()[-3000:]}")
-            time.sleep(0.02)
-
-    def stopped(self) -> dict:
-        """SIGTERM; the exit status must be 0 and the last event ``stopped`` (counters and drops)."""
-        rc = self.stop()
-        assert rc == 0, self.log_text()[-3000:]
-        assert "Traceback" not in self.log_text(), self.log_text()[-3000:]
-        (ev,) = self.events("stopped")
-        return ev
-
-
-def udp_socket_stats(port: int) -> tuple[int, int] | None:
-    """(bytes queued, datagrams dropped) of the UDP socket bound to 127.0.0.1:``port``, from Linux's /proc/net/udp."""
-    try:
-        rows = Path("/proc/net/udp").read_text().splitlines()[1:]
-    except OSError:
-        return None
-    addr = struct.unpack("=I", socket.inet_aton("127.0.0.1"))[0]  # the kernel prints it in host byte order
-    want = f"{addr:08X}:{port:04X}"
-    for row in rows:
-        f = row.split()
-        if f[1] == want:
-            return int(f[4].split(":")[1], 16), int(f[-1])
-    return None
-
-
-def wait_queue_below(port: int, limit: int, timeout: float = 20.0) -> None:
-    """Wait until the daemon has read its receive queue down to ``limit`` bytes (or its socket is gone)."""
-    end = time.monotonic() + timeout
-    while (s := udp_socket_stats(port)) is not None and s[0] > limit:
-        assert time.monotonic() < end, f"the daemon did not read its socket for {timeout} s (queue {s[0]} bytes)"
-        time.sleep(0.0005)
-
-
-# ---- the vehicle ----------------------------------------------------------------------------------
-class Telemetry:
-    """Messages of a healthy PX4 quadrotor hovering at 5 m in HOLD; ``t_us`` is its clock (starts at 1000 s)."""
-
-    def __init__(self, t0_s: float = 1000.0):
-        self.t_us = int(t0_s * 1e6)
-
-    def heartbeat(self, armed: bool = True):
-        base = d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (d.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-        return d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_PX4, base, HOLD, d.MAV_STATE_ACTIVE, 3)
-
-    def landed(self, state: int = d.MAV_LANDED_STATE_IN_AIR):
-        return d.MAVLink_extended_sys_state_message(d.MAV_VTOL_STATE_UNDEFINED, state)
-
-    def attitude(self, t_us=None, q=(1.0, 0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0)):
-        return d.MAVLink_attitude_quaternion_message((self.t_us if t_us is None else t_us) // 1000, *q, *rates)
-
-    def position(self, t_us=None, pos=(0.0, 0.0, -5.0), vel=(0.0, 0.0, 0.0)):
-        return d.MAVLink_local_position_ned_message((self.t_us if t_us is None else t_us) // 1000, *pos, *vel)
-
-    def esc_status(self, t_us=None, current=(5.0,) * 4, rpm=(HOVER_RPM,) * 4):
-        return d.MAVLink_esc_status_message(0, self.t_us if t_us is None else t_us, list(rpm), [12.6] * 4, list(current))
-
-    def outputs(self, t_us=None, fractions=(HOVER_FRACTION,) * 4):
-        return d.MAVLink_actuator_output_status_message(self.t_us if t_us is None else t_us, 0b1111, list(fractions) + [0.0] * 28)
-
-    def imu(self, t_us=None):
-        return d.MAVLink_highres_imu_message(
-            self.t_us if t_us is None else t_us, 0, 0, -9.81, 0, 0, 0, 0, 0, 0, 1013, 0, 0, 20, 0
-        )
-
-    def esc_info_msg(self, failed_motor: int | None = None, index: int = 0):
-        flags, online = [0] * 4, 0b1111
-        if failed_motor:
-            flags[failed_motor - 1] = d.ESC_FAILURE_GENERIC
-            online &= ~(1 << (failed_motor - 1))
-        return d.MAVLink_esc_info_message(index, self.t_us, 0, 4, d.ESC_CONNECTION_TYPE_DSHOT, online, flags, [0] * 4, [35] * 4)
-
-
-class Vehicle(Telemetry):
-    """The healthy vehicle on the daemon's onboard link (system 1, component 1), in real time.
-
-    Armed HEARTBEAT (1 Hz) with EXTENDED_SYS_STATE in air; every 10 ms a sample:
-    ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ESC_STATUS (hover rpm), ACTUATOR_OUTPUT_STATUS
-    (the hover command, which the daemon requests for its rpm check) and HIGHRES_IMU
-    last; ESC_INFO (all online, no flags) at 10 Hz.
-    """
-
-    def __init__(self, daemon_port: int, t0_s: float = 1000.0):
-        super().__init__(t0_s)
-        self.link = MavClient(*VEHICLE).connect(daemon_port)
-        self.sent = 0
-        self.received: list = []
-        self.ticks = 0
-
-    # sending
-    def send(self, msg) -> None:
-        self.link.send(msg)
-        self.sent += 1
-
-    def send_raw(self, data: bytes) -> None:
-        self.link.send_raw(data)
-        self.sent += 1
-
-    def status(self) -> None:
-        self.send(self.heartbeat())
-        self.send(self.landed())
-
-    def sample(self) -> None:
-        """The next 10 ms sample, HIGHRES_IMU last (it closes the sample)."""
-        self.t_us += 10_000
-        for msg in (self.attitude(), self.position(), self.esc_status(), self.outputs(), self.imu()):
-            self.send(msg)
-
-    def tick(self) -> None:
-        if self.ticks % 100 == 0:
-            self.status()
-        self.sample()
-        if self.ticks % 10 == 0:
-            self.send(self.esc_info_msg())
-        self.ticks += 1
-
-    # receiving
-    def poll(self, seconds: float) -> None:
-        self.received += self.link.collect(seconds)
-
-    def fly(self, seconds: float | None = None, stop: threading.Event | None = None, hook=None) -> None:
-        """Healthy telemetry in real time for ``seconds`` (or until ``stop``); ``hook(k)`` runs after tick k."""
-        n = None if seconds is None else round(seconds * 100)
-        k = 0
-        next_t = time.monotonic()
-        while (n is None or k < n) and not (stop is not None and stop.is_set()):
-            self.tick()
-            if hook is not None:
-                hook(k)
-            k += 1
-            next_t += 0.01
-            self.poll(next_t - time.monotonic())
-
-    def overrides(self) -> list:
-        return [m for m in self.received if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"]
-
-    def take_off(self, proc: DaemonProcess) -> None:
-        """Fly until the daemon has found us and answered with its HEARTBEAT."""
-        self.fly(0.3)
-        proc.wait_event("vehicle_found")
-        end = time.monotonic() + 5.0
-        while not any(
-            m.get_type() == "HEARTBEAT" and (m.get_srcSystem(), m.get_srcComponent()) == DAEMON_ID for m in self.received
-        ):
-            assert time.monotonic() < end, "the daemon never sent its HEARTBEAT to the vehicle"
-            self.fly(0.1)
-
-    def fail_motor_and_expect_override(self, proc: DaemonProcess, motor: int = 2):
-        """A real ESC failure flag: the daemon must answer with an override at once (it is still monitoring)."""
-        assert not self.overrides(), "an override before any real failure"
-        self.send(self.esc_info_msg(failed_motor=motor))
-        m = self.link.wait("SET_ACTUATOR_CONTROL_TARGET", timeout=2.0, seen=self.received)
-        assert (m.get_srcSystem(), m.get_srcComponent()) == DAEMON_ID
-        assert (m.target_system, m.target_component, m.group_mlx) == (*VEHICLE, 0)
-        b = AIRFRAME.birotor(motor)
-        controls = list(m.controls[:4])
-        assert all(math.isfinite(c) and 0.0 <= c <= 1.0 for c in controls), controls
-        for off in b.off_motors:
-            assert controls[off - 1] == 0.0, (off, controls)
-        for on in (b.plus_motor, b.minus_motor):
-            assert controls[on - 1] > 0.3, (on, controls)  # the running pair carries the vehicle
-        det = proc.wait_event("detected")
-        assert (det["motor"], det["source"]) == (motor, "esc_failure_flags")
-        proc.wait_event("engaging")
-        return m
-
-    def close(self) -> None:
-        self.link.close()
-
-
-def assert_never_engaged(proc: DaemonProcess, vehicle: Vehicle) -> None:
-    assert proc.proc.poll() is None, proc.log_text()[-3000:]
-    for name in ENGAGED:
-        assert not proc.events(name), (name, proc.events(name))
-    assert not vehicle.overrides()
-    assert not proc.events("handler_error"), proc.events("handler_error")
-
-
-@pytest.fixture
-def daemon(tmp_path):
-    """The real daemon on a free port and a healthy vehicle it has found; both always torn down."""
-    port = free_udp_port()
-    proc = DaemonProcess(port, tmp_path / "x.tlog")
-    vehicle = None
-    try:
-        proc.start()
-        vehicle = Vehicle(port)
-        vehicle.take_off(proc)
-        yield proc, vehicle
-    finally:
-        proc.stop()
-        if vehicle is not None:
-            vehicle.close()
-
-
 # ---- 1. fuzzing ------------------------------------------------------------------------------------
-N_FUZZ = 100_000
+N_FUZZ = 100_000  # into the sans-IO policy
+N_FUZZ_SOCKET = 10_000  # through the real process's socket (the wiring)
 
 
 def _encode(msg, src, seq: int, v1: bool = False) -> bytes:
@@ -461,22 +201,61 @@ def fuzz_payloads(rng: random.Random, n: int):
     return payloads, expect
 
 
+def _check_draws(expect, n: int) -> None:
+    assert expect["redrawn"] < 0.01 * n, expect
+    assert min(expect[k] for k in ("random", "mutated", "msgid", "v1")) > 0.1 * n, expect
+    assert expect["bad_frames"] >= expect["must_be_bad"] > 0.1 * n, expect
+    assert min(expect[k] for k in ("foreign_source", "unknown_frames", "vehicle_id_other_address")) > n / 100, expect
+
+
+@pytest.mark.slow  # about 7 s
+def test_fuzzed_datagrams_are_counted_never_engage_and_monitoring_goes_on():
+    """The sans-IO policy: 100,000 fuzzed datagrams from another address, 16 per 10 ms tick of a healthy flight."""
+    payloads, expect = fuzz_payloads(random.Random(20261214), N_FUZZ)
+    _check_draws(expect, N_FUZZ)
+    link = CoreLink()
+    link.take_off()
+    fuzzer = link.other(system=66, component=66)
+    per_tick = 16
+    it = iter(payloads)
+
+    def hook(k):
+        for _ in range(per_tick):
+            p = next(it, None)
+            if p is not None:
+                fuzzer.send_raw(p)
+
+    link.fly(N_FUZZ / per_tick / 100 + 0.1, hook=hook)
+    assert next(it, None) is None
+    assert_never_engaged(link, link)
+    # the next periodic counters report shows every bad frame of the fuzz, exactly
+    before = len(link.events("counters"))
+    link.fly(10.1)
+    counters = link.events("counters")[before]
+    for key in ("bad_frames", "unknown_frames", "foreign_source", "vehicle_id_other_address"):
+        assert counters[key] == expect[key], (key, counters, expect)
+    # still monitoring: a real failure flag is answered at once, for the latest live sample
+    m = link.fail_motor_and_expect_override(motor=2)
+    assert m.time_usec == link.t_us, (m.time_usec, link.t_us)
+    stopped = link.stopped()
+    c = stopped["counters"]
+    assert c["datagrams"] == N_FUZZ + link.sent, (c, link.sent)
+    assert c.get("handler_errors", 0) == 0 and stopped["dropped"] == {}
+
+
 @pytest.fixture
 def fuzz_set():
     """Drawn before the daemon starts, so that the fuzz fits between its 10 s counter reports."""
     t0 = time.monotonic()
-    payloads, expect = fuzz_payloads(random.Random(20261214), N_FUZZ)
+    payloads, expect = fuzz_payloads(random.Random(20261214), N_FUZZ_SOCKET)
     return payloads, expect, time.monotonic() - t0
 
 
 @pytest.mark.slow
-def test_fuzzed_datagrams_are_counted_never_engage_and_monitoring_goes_on(fuzz_set, daemon, tmp_path):
+def test_fuzzed_datagrams_through_the_real_socket_are_counted_never_engage_and_monitoring_goes_on(fuzz_set, daemon, tmp_path):
     payloads, expect, gen_s = fuzz_set
     proc, vehicle = daemon
-    assert expect["redrawn"] < 0.01 * N_FUZZ, expect
-    assert min(expect[k] for k in ("random", "mutated", "msgid", "v1")) > 0.1 * N_FUZZ, expect
-    assert expect["bad_frames"] >= expect["must_be_bad"] > 0.1 * N_FUZZ, expect
-    assert min(expect[k] for k in ("foreign_source", "unknown_frames", "vehicle_id_other_address")) > 1000, expect
+    _check_draws(expect, N_FUZZ_SOCKET)
     stats = udp_socket_stats(proc.port)
     if stats is None:
         pytest.skip("needs Linux /proc/net/udp to pace the fuzzer by the daemon's receive queue")
@@ -509,7 +288,7 @@ def test_fuzzed_datagrams_are_counted_never_engage_and_monitoring_goes_on(fuzz_s
         counters = proc.wait_event("counters", after=len(proc.events("counters")), timeout=12.0)
         for key in ("bad_frames", "unknown_frames", "foreign_source", "vehicle_id_other_address"):
             assert counters[key] == expect[key], (key, counters, expect)
-        assert counters["datagrams"] > N_FUZZ and "handler_errors" not in counters, counters
+        assert counters["datagrams"] > N_FUZZ_SOCKET and "handler_errors" not in counters, counters
         stop.set()
         flying.join(5.0)
         assert not errors, errors
@@ -529,7 +308,7 @@ def test_fuzzed_datagrams_are_counted_never_engage_and_monitoring_goes_on(fuzz_s
     kernel_drops = late[1] - drops_before
     assert kernel_drops == 0, f"the kernel dropped {kernel_drops} datagrams: the pacing did not keep up"
     c = stopped["counters"]
-    assert c["datagrams"] == N_FUZZ + vehicle.sent, (c, vehicle.sent)
+    assert c["datagrams"] == N_FUZZ_SOCKET + vehicle.sent, (c, vehicle.sent)
     for key in ("bad_frames", "unknown_frames", "foreign_source"):
         assert c[key] == expect[key], (key, c, expect)
     assert c.get("handler_errors", 0) == 0, c
@@ -542,7 +321,9 @@ def test_fuzzed_datagrams_are_counted_never_engage_and_monitoring_goes_on(fuzz_s
         if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and (msg.get_srcSystem(), msg.get_srcComponent()) == DAEMON_ID
     ]
     assert sent_overrides and min(sent_overrides) >= t_fail_us
-    print(f"fuzz: {N_FUZZ} datagrams drawn in {gen_s:.1f} s, sent in {fuzz_s:.1f} s ({N_FUZZ / fuzz_s:.0f}/s); {dict(expect)}")
+    print(
+        f"fuzz: {N_FUZZ_SOCKET} datagrams drawn in {gen_s:.1f} s, sent in {fuzz_s:.1f} s ({N_FUZZ_SOCKET / fuzz_s:.0f}/s); {dict(expect)}"
+    )
 
 
 # ---- 2. hostile, well-formed telemetry ------------------------------------------------------------
@@ -662,23 +443,16 @@ def _absurd(v: Vehicle, other: MavClient):
 HOSTILE = {"non_finite": _non_finite, "foreign_source": _foreign_source, "timestamps": _timestamps, "absurd": _absurd}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("case", sorted(HOSTILE))
-def test_hostile_telemetry_never_engages_and_is_counted(daemon, case):
-    proc, vehicle = daemon
-    other = MavClient(2, 1).connect(proc.port)
-    try:
-        hook, dropped, foreign = HOSTILE[case](vehicle, other)
-        vehicle.fly(0.5, hook=hook)
-        vehicle.fly(0.3)  # healthy again
-        assert_never_engaged(proc, vehicle)
-        other.drain()
-        m = vehicle.fail_motor_and_expect_override(proc, motor=1)
-        # the hostile samples never became the state: the override answers the latest healthy sample
-        assert m.time_usec == vehicle.t_us, (m.time_usec, vehicle.t_us)
-        stopped = proc.stopped()
-    finally:
-        other.close()
+def _hostile(proc, vehicle, other, case: str) -> None:
+    hook, dropped, foreign = HOSTILE[case](vehicle, other)
+    vehicle.fly(0.5, hook=hook)
+    vehicle.fly(0.3)  # healthy again
+    assert_never_engaged(proc, vehicle)
+    other.drain()
+    m = vehicle.fail_motor_and_expect_override(proc, motor=1)
+    # the hostile samples never became the state: the override answers the latest healthy sample
+    assert m.time_usec == vehicle.t_us, (m.time_usec, vehicle.t_us)
+    stopped = proc.stopped()
     assert stopped["dropped"] == dict(dropped), stopped
     c = stopped["counters"]
     assert c.get("foreign_source", 0) == (foreign() if callable(foreign) else foreign), c
@@ -690,11 +464,25 @@ def test_hostile_telemetry_never_engages_and_is_counted(daemon, case):
         assert not proc.events("vehicle_statustext")  # the foreign failure text was not even read
 
 
-@pytest.mark.slow
-def test_far_future_timestamp_never_engages(daemon):
-    """One sample stamped at the end of the uint32 ms clock (or a vehicle that reboots): safe, and failures still act."""
-    proc, vehicle = daemon
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+def test_hostile_telemetry_never_engages_and_is_counted(case):
+    link = CoreLink()
+    link.take_off()
+    _hostile(link, link, link.other(), case)
 
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["foreign_source", "absurd"])
+def test_hostile_telemetry_through_the_real_socket(daemon, case):
+    proc, vehicle = daemon
+    other = MavClient(2, 1).connect(proc.port)
+    try:
+        _hostile(proc, vehicle, other, case)
+    finally:
+        other.close()
+
+
+def _far_future(proc, vehicle) -> None:
     def hook(k):
         if k == 10:
             t = (2**32 - 1) * 1000
@@ -708,6 +496,13 @@ def test_far_future_timestamp_never_engages(daemon):
     assert m.time_usec == vehicle.t_us, (m.time_usec, vehicle.t_us)
     stopped = proc.stopped()
     assert stopped["counters"].get("handler_errors", 0) == 0
+
+
+def test_far_future_timestamp_never_engages():
+    """One sample stamped at the end of the uint32 ms clock (or a vehicle that reboots): safe, and failures still act."""
+    link = CoreLink()
+    link.take_off()
+    _far_future(link, link)
 
 
 # ---- 3. configuration and --connect -----------------------------------------------------------------

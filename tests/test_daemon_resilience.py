@@ -1,8 +1,8 @@
-# ruff: noqa: F811 - pytest fixtures imported from test_daemon_input are test parameters here
-"""The real ``failsafe run`` through a tumble, a vehicle reboot and its own kill -9 (issue 11).
+"""``failsafe run`` through a tumble, a vehicle reboot, a reordering link, lost samples and its own kill -9 (issue 11).
 
 This file plays the vehicle with the same frames as tests/test_daemon_input.py (a PX4
-quadrotor hovering at 5 m, system 1, component 1):
+quadrotor hovering at 5 m, system 1, component 1), against the daemon's sans-IO policy
+(tests/daemon_proc.py CoreLink) and, where the wiring matters, the real process:
 
 * a tumble at 100 rad/s keeps every attitude sample (only rates beyond any gyro's range
   are refused), and a failure during it is answered against the live sample;
@@ -23,21 +23,39 @@ import threading
 import time
 import tomllib
 
+import pytest
 import tomli_w
 
 from failsafe.core.settings import load_settings
 from failsafe.mavlink import PX4_MAIN_MODE, px4_custom_mode
 
+from .daemon_proc import DAEMON_CONFIG, CoreLink, DaemonProcess, Vehicle, d
 from .sitl_proc import ROOT, free_udp_port
-from .test_daemon_input import DAEMON_CONFIG, DaemonProcess, Vehicle, d
-from .test_daemon_input import daemon as daemon_vehicle  # noqa: F401 - the same fixture: real daemon, found vehicle
 
 OFFBOARD = px4_custom_mode(PX4_MAIN_MODE["OFFBOARD"], 0)
 PX4_DEFAULT_COM_OF_LOSS_T_S = 1.0  # PX4 commander_params.c
 
 
-def test_tumble_at_100_rad_s_keeps_its_samples(daemon_vehicle):
-    proc, vehicle = daemon_vehicle
+@pytest.fixture
+def link():
+    """The sans-IO daemon and a healthy vehicle it has found."""
+    v = CoreLink()
+    v.take_off()
+    return v
+
+
+@pytest.fixture(params=["core", pytest.param("process", marks=pytest.mark.slow)])
+def daemon_vehicle(request):
+    """(daemon, vehicle): the sans-IO policy, then the real process on a free loopback port."""
+    if request.param == "core":
+        v = CoreLink()
+        v.take_off()
+        return v, v
+    return request.getfixturevalue("daemon")
+
+
+def test_tumble_at_100_rad_s_keeps_its_samples(link):
+    proc, vehicle = link, link
     tumble = (100.0, -30.0, 8.0)
     vehicle.fly(0.3, hook=lambda k: vehicle.send(vehicle.attitude(rates=tumble)))  # each sample's attitude again, tumbling
     m = vehicle.fail_motor_and_expect_override(proc, motor=2)
@@ -49,12 +67,12 @@ def test_tumble_at_100_rad_s_keeps_its_samples(daemon_vehicle):
     assert stopped["dropped"].get("attitude_out_of_range") == 3, stopped
 
 
-def test_reboot_asks_for_every_stream_again(daemon_vehicle):
-    proc, vehicle = daemon_vehicle
+def test_reboot_asks_for_every_stream_again(link):
+    proc, vehicle = link, link
     vehicle.fly(0.3)
     before = _requests(vehicle)
     assert before[d.MAV_CMD_SET_MESSAGE_INTERVAL] >= 1 and before[d.MAV_CMD_REQUEST_MESSAGE] >= 3
-    time.sleep(0.5)  # the reboot: silence, then a clock that starts again near zero
+    vehicle.advance(0.5)  # the reboot: silence, then a clock that starts again near zero
     vehicle.t_us = 2_000_000
     vehicle.fly(0.5)
     proc.wait_event("vehicle_clock_resync")
@@ -88,6 +106,7 @@ class FailedVehicle(Vehicle):
         return super().esc_info_msg(failed_motor or self.failed, index)
 
 
+@pytest.mark.slow
 def test_kill_9_restarted_at_once_streams_within_the_override_timeout(tmp_path):
     """Daemon 1 flies the vehicle and is killed; daemon 2, started at once without --connect,
     streams the saved command within PX4's COM_OF_LOSS_T and then engages from telemetry."""
@@ -149,11 +168,11 @@ def test_kill_9_restarted_at_once_streams_within_the_override_timeout(tmp_path):
         vehicle.close()
 
 
-def test_a_reordered_old_heartbeat_is_not_acted_on(daemon_vehicle):
+def test_a_reordered_old_heartbeat_is_not_acted_on(link):
     """A HEARTBEAT that arrives after newer frames (a reordering link) carries a stale mode: it is counted, not used."""
-    proc, vehicle = daemon_vehicle
+    proc, vehicle = link, link
     vehicle.fly(0.2)
-    enc = vehicle.link.enc
+    enc = vehicle.enc
     enc.seq = (enc.seq - 5) % 256  # as if sent five frames ago
     vehicle.send(vehicle.heartbeat(armed=False))
     enc.seq = (enc.seq + 5) % 256
@@ -162,12 +181,35 @@ def test_a_reordered_old_heartbeat_is_not_acted_on(daemon_vehicle):
     assert proc.stopped()["counters"].get("heartbeat_out_of_order") == 1
 
 
-def test_every_mode_request_travels_behind_an_override_in_one_datagram(daemon_vehicle):
+def test_every_request_to_fly_the_vehicle_travels_behind_an_override_in_one_datagram(link):
+    """The policy's datagrams, exactly: the first request to fly the vehicle (PX4: OFFBOARD) goes in the first
+    override's datagram, behind it, engage.request_datagrams times, and so does every retry until the vehicle
+    confirms (here it never does: it stays in HOLD)."""
+    copies = load_settings(DAEMON_CONFIG).engage.request_datagrams
+    assert copies >= 2
+    link.datagrams.clear()
+    link.send(link.esc_info_msg(failed_motor=2))
+    link.fly(0.3)
+    kinds = [([_kind(m) for m in link.parser_of(frames)], n) for frames, n in link.datagrams]
+    first = next(i for i, (g, _) in enumerate(kinds) if "SET_ACTUATOR_CONTROL_TARGET" in g)
+    requests = [(g, n) for g, n in kinds if "COMMAND_LONG:176" in g]
+    assert kinds[first][0].index("SET_ACTUATOR_CONTROL_TARGET") < kinds[first][0].index("COMMAND_LONG:176")  # at once
+    assert all(n == copies and g.index("SET_ACTUATOR_CONTROL_TARGET") < g.index("COMMAND_LONG:176") for g, n in requests)
+    assert len(requests) >= 25, len(requests)  # retried about every 10 ms sample over 0.3 s
+    assert link.events("engaging") and not link.events("control_confirmed")
+
+
+def _kind(m) -> str:
+    return m.get_type() if m.get_type() != "COMMAND_LONG" else f"COMMAND_LONG:{m.command}"
+
+
+@pytest.mark.slow
+def test_every_mode_request_travels_behind_an_override_in_one_datagram_on_the_wire(daemon):
     """Issue 11: the OFFBOARD request goes with the first override, in the same datagram behind it
     (a datagram arrives whole or not at all, so no link can let the request overtake the stream),
     each such datagram engage.request_datagrams times, and the retries, until the vehicle
     confirms, likewise.  Here the vehicle never confirms (it stays in HOLD)."""
-    proc, vehicle = daemon_vehicle
+    proc, vehicle = daemon
     vehicle.send(vehicle.esc_info_msg(failed_motor=2))
     datagrams: list[list[str]] = []
     end = time.monotonic() + 0.3
@@ -177,7 +219,7 @@ def test_every_mode_request_travels_behind_an_override_in_one_datagram(daemon_ve
         while (left := tick_end - time.monotonic()) > 0:
             msgs = vehicle.link.recv(left)
             if msgs:
-                datagrams.append([m.get_type() if m.get_type() != "COMMAND_LONG" else f"COMMAND_LONG:{m.command}" for m in msgs])
+                datagrams.append([_kind(m) for m in msgs])
     first_override = next(i for i, g in enumerate(datagrams) if "SET_ACTUATOR_CONTROL_TARGET" in g)
     requests = [i for i, g in enumerate(datagrams) if "COMMAND_LONG:176" in g]
     assert requests and requests[0] == first_override, datagrams[first_override : first_override + 3]  # at once
@@ -211,10 +253,13 @@ def test_a_lost_sample_is_dead_reckoned_and_its_step_taken_on_time(daemon_vehicl
         else:
             lost.add(vehicle.t_us)
         next_t += 0.01
-        vehicle.poll(next_t - time.monotonic())
+        vehicle.poll(0.01 if isinstance(vehicle, CoreLink) else next_t - time.monotonic())
     vehicle.poll(0.05)
     answered = {m.time_usec for m in vehicle.overrides()}
     # without prediction none of the lost instants is answered; this vehicle's own 10 ms ticks
     # jitter on a loaded machine (then a real sample may come before its prediction is due)
     assert len(answered & lost) >= 0.5 * len(lost), (len(answered & lost), len(lost))
     assert len(answered & sent) >= 0.5 * len(sent), (len(answered & sent), len(sent))
+    if isinstance(vehicle, CoreLink):  # on the simulated clock there is no jitter: every instant is answered
+        assert lost <= answered and sent <= answered, (sorted(lost - answered), sorted(sent - answered))
+        assert vehicle.core.counters["samples_predicted"] >= len(lost)

@@ -1,5 +1,6 @@
-"""MAVLink 2 signing: with a key, the real daemon acts only on correctly signed frames."""
+"""MAVLink 2 signing: with a key, the daemon acts only on correctly signed frames (its sans-IO policy, and the real process)."""
 
+import dataclasses
 import json
 import select
 import subprocess
@@ -15,6 +16,7 @@ from failsafe.mavlink.codec import sign
 from sitl.harness.loopback import free_port
 
 from .conftest import FAILSAFE_DATA, ROOT
+from .daemon_proc import CoreLink, load_settings
 
 sys.path.insert(0, str(ROOT / "bench"))
 from daemon import Vehicle  # noqa: E402  (the benchmark's vehicle stimulus)
@@ -69,6 +71,25 @@ def fly(v: Vehicle, samples: int = 30) -> list:
     return got
 
 
+def test_the_policy_drops_unsigned_and_wrongly_signed_frames_and_acts_on_signed_ones():
+    s = load_settings(FAILSAFE_DATA / "failsafe.toml")
+    signed = dataclasses.replace(s, link=dataclasses.replace(s.link, signing_key_hex=KEY.hex()))
+    for key, acts in ((None, False), (WRONG, False), (KEY, True)):
+        link = CoreLink(signed)
+        if key is not None:
+            sign(link.enc, key, outgoing=True)
+        link.fly(0.3)
+        link.send(link.esc_info_msg(failed_motor=2))
+        assert bool(link.overrides()) is acts and bool(link.events("detected")) is acts, key
+        if not acts:
+            assert not link.events("vehicle_found") and link.core.counters["bad_frames"] >= 150  # every frame refused
+    checker = new_parser()
+    sign(checker, KEY, outgoing=False)
+    res = parse_datagram(checker, b"".join(link.datagrams[0][0]))  # the daemon's own frames are signed
+    assert res.messages and res.bad == 0 and res.messages[0]._signed
+
+
+@pytest.mark.slow
 def test_unsigned_and_wrongly_signed_telemetry_never_engages(signed_daemon):
     port, proc, log = signed_daemon
     wait_started(log)
@@ -97,6 +118,7 @@ def test_unsigned_and_wrongly_signed_telemetry_never_engages(signed_daemon):
     assert stopped["counters"]["bad_frames"] >= 60  # every unsigned and wrongly signed frame
 
 
+@pytest.mark.slow
 def test_daemon_frames_are_signed(signed_daemon):
     port, _, log = signed_daemon
     wait_started(log)

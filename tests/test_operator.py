@@ -22,9 +22,9 @@ from failsafe.core import events as ev
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink.codec import statustext_chunks
 from tests.sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
-from tests.test_daemon_input import DaemonProcess, Vehicle
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
+from .daemon_proc import CoreLink, DaemonProcess, Vehicle
 
 BIN = Path(sys.executable).parent  # the console scripts of the environment running the tests
 HOVER = str(SITL_DATA / "starts" / "hover.toml")
@@ -154,7 +154,9 @@ def test_overrides_refused_by_px4_1_14_and_other_autopilots():
     assert "ARDUPILOTMEGA" in overrides_refused(d.MAV_AUTOPILOT_ARDUPILOTMEGA, 4 << 24)
 
 
+@pytest.mark.slow
 def test_daemon_warns_when_no_vehicle_is_heard(tmp_path):
+    """The real process: its blind-warning task runs on its own clock with nothing on the port."""
     daemon = DaemonProcess(free_udp_port(), tmp_path / "f.tlog")
     try:
         daemon.start()
@@ -164,36 +166,33 @@ def test_daemon_warns_when_no_vehicle_is_heard(tmp_path):
     assert ev["silent_s"] >= 5.0 and "cannot be protected" in ev["note"] and ev["connect"].startswith("udpin://")
 
 
-def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuses_overrides(tmp_path):
-    """A vehicle peer that sends HEARTBEAT and state but no ESC telemetry, and says it is PX4 v1.14:
-    the daemon logs both and tells the GCS through the vehicle link."""
-    port = free_udp_port()
-    daemon = DaemonProcess(port, tmp_path / "f.tlog")
-    v = Vehicle(port)
-    try:
-        daemon.start()
-        v.status()
-        daemon.wait_event("vehicle_found", timeout=10)
-        v.send(d.MAVLink_autopilot_version_message(0, (1 << 24) | (14 << 16) | 255, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                   0, 0, 0, [0] * 18))  # fmt: skip
-        end = time.monotonic() + 12
-        while time.monotonic() < end and not any("no ESC" in t for _, t in _gcs_texts(v.received, DAEMON_COMPONENT)):
+def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuses_overrides():
+    """A vehicle that sends HEARTBEAT and state but no ESC telemetry, and says it is PX4 v1.14: the daemon's
+    policy logs both and tells the GCS through the vehicle link (each once), and says when ESC telemetry returns."""
+    v = CoreLink()
+    v.status()
+    assert v.events("vehicle_found")
+    v.send(d.MAVLink_autopilot_version_message(0, (1 << 24) | (14 << 16) | 255, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                               0, 0, 0, [0] * 18))  # fmt: skip
+    for k in range(700):  # 7 s of state samples, no ESC_STATUS / ESC_INFO
+        if k % 100 == 0:
             v.status()
-            for _ in range(10):  # state samples, no ESC_STATUS / ESC_INFO
-                v.t_us += 10_000
-                for msg in (v.attitude(), v.position(), v.imu()):
-                    v.send(msg)
-                v.poll(0.01)
-        ovr = daemon.wait_event("overrides_unsupported", timeout=1)
-        esc = daemon.wait_event("no_esc_telemetry", timeout=1)
-    finally:
-        daemon.stop()
-        v.close()
+        v.t_us += 10_000
+        for msg in (v.attitude(), v.position(), v.imu()):
+            v.send(msg)
+        v.advance(0.01)
+    (ovr,) = v.events("overrides_unsupported")
+    (esc,) = v.events("no_esc_telemetry")
     assert "v1.14" in ovr["autopilot"] and esc["silent_s"] >= 5.0
     said = _gcs_texts(v.received, DAEMON_COMPONENT)
     assert (d.MAV_SEVERITY_ERROR, "Failsafe inoperative: PX4 v1.14.0 (SET_ACTUATOR_CONTROL_TARGET was removed in v1.14) "
             "takes no actuator overrides") in said, said  # fmt: skip
-    assert any(s == d.MAV_SEVERITY_WARNING and t.startswith("Failsafe blind: no ESC telemetry") for s, t in said), said
+    assert [t for s, t in said if t.startswith("Failsafe blind: no ESC telemetry")] == [
+        "Failsafe blind: no ESC telemetry for 5 s"
+    ]
+    v.send(v.esc_status())
+    v.advance(1.0)
+    assert v.events("no_esc_telemetry_cleared")
 
 
 # ---- logs that open in standard tools ------------------------------------------------------------

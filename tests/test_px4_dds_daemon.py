@@ -1,4 +1,3 @@
-# ruff: noqa: F811 - the MAVSDK fixture from test_px4_sitl is a test parameter here
 """End to end on the real PX4 v1.16.1 SITL: the real daemon (``failsafe run --autopilot px4-dds``) after a motor
 failure in our physics, over DDS ``ActuatorMotors`` (``sitl.harness.px4.fly_dds_failure``).
 
@@ -22,8 +21,6 @@ if PX4_DIR is None:
     )
 
 pytestmark = pytest.mark.slow
-
-from .test_px4_sitl import mavsdk_system  # noqa: E402, F401 - the same client fixture, on this module's own PX4
 
 
 @pytest.fixture(scope="module")

@@ -282,24 +282,6 @@ async def _sim_sleep(px4, seconds: float) -> float:
     return t
 
 
-@pytest.fixture(scope="module")
-def mavsdk_system(px4):
-    """One MAVSDK client for the module: PX4's onboard link answers the first peer that talked to it."""
-    from mavsdk import log_subscribe
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-
-    log_subscribe(lambda level, msg, file, line: True)
-
-    async def connect():
-        drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        await drone.add_any_connection(px4.mavlink_url)
-        return drone, await drone.first_autopilot(timeout_s=30.0)
-
-    drone, system = asyncio.run(connect())
-    assert system is not None, "MAVSDK did not discover PX4"
-    yield system
-
-
 def _mavsdk(system):
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
