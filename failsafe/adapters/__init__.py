@@ -29,7 +29,6 @@ from failsafe.adapters.ardupilot import ArduPilotAdapter
 from failsafe.adapters.base import Adapter
 from failsafe.adapters.px4_dds import Px4DdsAdapter  # cyclonedds is imported when its transport starts
 from failsafe.adapters.px4_mavlink import Px4MavlinkAdapter
-from failsafe.mavlink import dialect as d
 
 AUTOPILOT_CHOICES = ("auto", "px4", "ardupilot", "px4-dds")
 
@@ -45,7 +44,7 @@ def adapter_class(name: str) -> type[Adapter]:
 
 def name_for_heartbeat(autopilot: int) -> str:
     """The adapter for a vehicle's HEARTBEAT ``autopilot``: ArduPilot's, else PX4's (today's path)."""
-    return "ardupilot" if autopilot == d.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+    return "ardupilot" if ArduPilotAdapter.recognises(autopilot) else "px4"
 
 
 def make_adapter(name: str, settings) -> Adapter:

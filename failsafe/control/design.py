@@ -98,17 +98,6 @@ def linear_model(airframe: Airframe, birotor: Birotor, eq: Equilibrium):
     return a, b
 
 
-def discretise(a, b, dt_s: float):
-    """Zero-order-hold discretisation: expm of the augmented matrix [[A, B], [0, 0]] dt (what
-    scipy.signal.cont2discrete does for "zoh"; scipy.signal costs ~0.5 s of daemon start-up)."""
-    n, m = a.shape[0], b.shape[1]
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n] = a
-    aug[:n, n:] = b
-    e = expm(aug * dt_s)
-    return e[:n, :n], e[:n, n:]
-
-
 def dlqr(ad, bd, q, r, decay_rate_rad_s: float, dt_s: float):
     """Discrete LQR gain for u = -K x with all poles inside |z| < exp(-decay * dt)."""
     s = math.exp(decay_rate_rad_s * dt_s)

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 from failsafe.control.planner import Setpoint
-from failsafe.model.airframe import Airframe, Birotor, arm_inertia  # noqa: F401 - arm_inertia re-exported
+from failsafe.model.airframe import Airframe, Birotor
 from failsafe.model.rotation import quat_to_rotmat
 
 

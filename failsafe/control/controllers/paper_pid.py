@@ -24,12 +24,11 @@ from failsafe.control.controllers.base import (
     PositionPid,
     VehicleState,
     arm_frame,
-    arm_inertia,
     birotor_motor_speeds,
     check_finite,
 )
 from failsafe.control.planner import Setpoint
-from failsafe.model.airframe import Airframe, Birotor
+from failsafe.model.airframe import Airframe, Birotor, arm_inertia
 from failsafe.model.rotation import euler_from_rotmat
 from failsafe.model.specs import spec
 
