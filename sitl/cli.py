@@ -14,7 +14,7 @@ from failsafe.model.extras import MissingExtra
 from failsafe.model.resources import data_file, resolve
 from failsafe.model.specs import ConfigError
 
-# The controllers and the physics (numpy, scipy, numba) are imported inside main(), so that
+# The controllers and the physics (numpy, numba) are imported inside main(), so that
 # Ctrl-C during the imports ends with one line too.
 SEED_MAX = 2**32 - 1
 
@@ -527,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # what the simulator needs beyond the daemon's base install (module: what brings it)
-SITL_MODULES = ("numba", "tomli_w", "tqdm", "mavsdk", "matplotlib")
+SITL_MODULES = ("numba", "tomli_w", "tqdm", "scipy", "mavsdk", "matplotlib")
 
 
 def missing_sitl_extra() -> MissingExtra | None:

@@ -6,9 +6,10 @@ import pytest
 from numpy.testing import assert_allclose
 
 from failsafe.control.controllers import NonFiniteInput, VehicleState, load_gains, make_controller
-from failsafe.control.controllers.base import arm_frame, arm_inertia, birotor_motor_speeds
+from failsafe.control.controllers.base import arm_frame, birotor_motor_speeds
 from failsafe.control.controllers.paper_pid import euler_rates, pitch_torque
 from failsafe.control.planner import Setpoint
+from failsafe.model.airframe import arm_inertia
 from failsafe.model.rotation import euler_from_rotmat, quat_from_euler
 from sitl.model.physics import State, derivative
 

@@ -1,4 +1,4 @@
-"""Design of the reduced-attitude birotor loop (pure; numpy and scipy only).
+"""Design of the reduced-attitude birotor loop (pure; numpy only: failsafe.control.linalg).
 
 The birotor spins about its thrust axis.  In the arm frame A (x_A along the running
 arm) the spinning hover is an equilibrium that is *constant in the body frame*
@@ -19,8 +19,8 @@ single torque axis, turning with the body, reaches both tilt directions through 
 spin and the gyroscopic coupling: the pair is controllable whenever r != 0, a != 0 and
 r + a != 0 (a = J_x dp/dt / q).  At r = 0 it is not: p + a n_x is then conserved,
 which is why the spin must build up before a large tilt can be undone.  The gains are
-a discrete LQR on the zero-order-hold model at the control period (scipy's
-solve_discrete_are), with a prescribed decay rate: the Riccati equation is solved for
+a discrete LQR on the zero-order-hold model at the control period
+(failsafe.control.linalg.solve_discrete_are), with a prescribed decay rate: the Riccati equation is solved for
 the model scaled by exp(alpha dt), which places every nominal closed-loop pole left of
 -2 alpha.  No attitude integral is needed: a world-frame bias is removed by the
 position PID's integral, and of a body-fixed torque bias a single torque axis could
@@ -33,8 +33,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
 
+from failsafe.control.linalg import expm, solve_discrete_are
 from failsafe.model.airframe import Airframe, Birotor, arm_inertia
 
 STATE_NAMES = ("n_x", "n_y", "p_rad_s", "q_rad_s")

@@ -14,7 +14,7 @@ never half of one.  It holds:
 A clean end of the landing (DONE, ABORTED, a handed-back stop) deletes it.  So after a
 crash (``kill -9``, an exception, the watchdog) a state file younger than
 ``max_age_s`` means: the vehicle was being flown by us a moment ago.  The restarted
-daemon then, before it imports anything heavy (pymavlink's dialect, numpy, scipy: about
+daemon then, before it imports anything heavy (pymavlink's dialect, numpy: about
 1 s on a Raspberry Pi class CPU and more on a loaded one), binds its port and streams the
 saved safe-descent frame to the saved address every 10 ms from a thread, so the vehicle's
 override timeout (COM_OF_LOSS_T) does not run out while it starts.  The full daemon then

@@ -1,7 +1,7 @@
 """Optional dependencies: each comes with an extra of the distribution, and its absence is one clear error.
 
-The base install is what the daemon needs on PX4 over MAVLink and on ArduPilot (pymavlink, numpy,
-scipy).  Everything else is an extra (``pyproject.toml``): ``px4-dds`` (cyclonedds), ``inject``
+The base install is what the daemon needs on PX4 over MAVLink and on ArduPilot (pymavlink and
+numpy).  Everything else is an extra (``pyproject.toml``): ``px4-dds`` (cyclonedds), ``inject``
 (mavsdk), ``plots`` (matplotlib), ``sitl`` (the simulator: numba and the rest), ``analysis``,
 ``dask`` and ``test``.
 """

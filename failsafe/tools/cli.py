@@ -146,7 +146,7 @@ def cmd_design(args) -> int:
 
 
 def cmd_run(args) -> int:
-    # Restart and resume: before any heavy import (pymavlink's dialect, numpy, scipy), a fresh
+    # Restart and resume: before any heavy import (pymavlink's dialect, numpy), a fresh
     # state file left by a daemon that died mid-landing starts the saved safe descent at once.
     from failsafe.daemon import resume as rs
 

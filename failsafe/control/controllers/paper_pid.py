@@ -17,7 +17,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from failsafe.control.controllers.base import (
     ControlOutput,
@@ -27,6 +26,7 @@ from failsafe.control.controllers.base import (
     birotor_motor_speeds,
     check_finite,
 )
+from failsafe.control.linalg import expm
 from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import Airframe, Birotor, arm_inertia
 from failsafe.model.rotation import euler_from_rotmat
