@@ -100,7 +100,7 @@ def cmd_scenario(args) -> int:
 
         work = Path(args.work_dir) if args.work_dir else Path("out") / "loopback" / f"{sc.name}-{sc.controller}-{sc.gyroscopics}"
         try:
-            report, record = run_loopback(sc, work, lockstep=not args.realtime)
+            report, record = run_loopback(sc, work, lockstep=not args.realtime, failsafe=args.failsafe)
         except LoopbackError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -428,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--plots", help="write Fig. 3-style PNG plots into this folder")
     sp.add_argument("--realtime", action="store_true", help="loopback: wall-clock paced instead of lockstep")
     sp.add_argument("--work-dir", help="loopback: folder for the generated configs, logs and flight logs")
+    sp.add_argument("--failsafe", metavar="COMMAND", help="loopback: the daemon to fly, e.g. another install's bin/failsafe "
+                    "(default: the failsafe beside this sitl)")  # fmt: skip
     sp.set_defaults(func=cmd_scenario)
     sp = sub.add_parser("min-altitude", help="search the lowest hover altitude from which a loopback failure is survived")
     sp.add_argument("file", help="a ground-start loopback scenario, e.g. sitl:scenarios/hover_failure.toml")

@@ -232,7 +232,10 @@ def cmd_inject(args) -> int:
 
 
 def cmd_plot(args) -> int:
+    from failsafe.model.extras import require
     from failsafe.tools.logs import record_from_tlog
+
+    require("matplotlib", "plots", "failsafe plot")  # before the log is read: a missing extra is said first
     from failsafe.tools.plots import plot_fig3
 
     record, summary = record_from_tlog(args.log)

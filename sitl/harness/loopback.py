@@ -423,8 +423,12 @@ def _log_has(path: Path, text: str) -> bool:
         return False
 
 
-def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, progress=print) -> tuple[dict, FlightRecord]:
+def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, progress=print,
+                 failsafe: str | Path | None = None) -> tuple[dict, FlightRecord]:  # fmt: skip
+    """Fly ``sc`` with the real processes; ``failsafe`` is the daemon's command (default: the ``failsafe`` beside
+    this ``sitl``), e.g. another install's, so that a companion computer's wheel flies against this SITL."""
     lb = sc.loopback
+    daemon_cmd = str(failsafe) if failsafe is not None else str(BIN / "failsafe")
     if lb is None:
         raise LoopbackError(f"scenario {sc.name} has no [loopback] section; run it with --offline")
     wall0 = time.perf_counter()
@@ -442,7 +446,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
         relay = procs.start("relay", relay_argv(lb.link, ports, out), out / "relay.log") if lb.link else None
         sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(sitl_cfg), *clock, "--report", str(out / "sitl.json"),
                                     "--truth-log", str(out / "truth.npy")], out / "sitl.log")  # fmt: skip
-        fs = procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(fs_cfg), "--log-format", "json",
+        fs = procs.start("failsafe", [daemon_cmd, "run", "--config", str(fs_cfg), "--log-format", "json",
                                       "--tlog", str(out / "failsafe.tlog"), "--name", sc.name], out / "failsafe.jsonl")  # fmt: skip
         tail = EventTail(out / "failsafe.jsonl")
         progress(
