@@ -83,9 +83,10 @@ def _wall(e: dict) -> float:
     return datetime.fromisoformat(e["ts"].replace("Z", "+00:00")).timestamp()
 
 
-def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
+def process_run(case: str, after_s: float, seed: int, out: Path, failsafe: str | None = None) -> dict:
     """kill -9 (restarted at once, as systemd with RestartSec=0) or SIGTERM, ``after_s`` of wall
-    time after the daemon's plan; real time, the relay (no impairment) on the onboard link."""
+    time after the daemon's plan; real time, the relay (no impairment) on the onboard link.  ``failsafe``:
+    the daemon's command (default: the one beside this interpreter), e.g. a wheel install's."""
     import asyncio
     import subprocess
     from contextlib import ExitStack
@@ -107,7 +108,7 @@ def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
         )
 
         def daemon(k: int):
-            return procs.start(f"failsafe{k}", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
+            return procs.start(f"failsafe{k}", [failsafe or str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
                                                 "--tlog", str(out / f"failsafe{k}.tlog")], out / f"failsafe{k}.jsonl")  # fmt: skip
 
         d1 = daemon(1)
@@ -238,7 +239,14 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--seed0", type=int, default=1)
     ap.add_argument("--json", help="append each run's record here (JSON lines)")
+    ap.add_argument("--failsafe", metavar="COMMAND", help="kill/sigterm: the daemon to run, e.g. a wheel install's bin/failsafe")
+    ap.add_argument("--busy", action="store_true", help="keep one core busy with a spinning process during each run")
     args = ap.parse_args()
+    busy = None
+    if args.busy:
+        import subprocess
+
+        busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     rows = []
     for k in range(args.runs):
         seed = args.seed0 + k
@@ -273,7 +281,7 @@ def main() -> int:
         try:
             if args.case in ("kill", "sigterm"):
                 label = f"{args.case} {args.after:g} s into the landing"
-                rec = process_run(args.case, args.after, seed, out)
+                rec = process_run(args.case, args.after, seed, out, failsafe=args.failsafe)
             else:
                 rec = impaired_run(link, out, args.tau)
         except Exception as exc:  # noqa: BLE001 - a failed run is a result too
@@ -284,10 +292,16 @@ def main() -> int:
         if args.json:
             with open(args.json, "a") as fh:
                 fh.write(json.dumps(rec) + "\n")
+    if busy is not None:
+        busy.kill()
     landed = sum(r["outcome"] == "landed" for r in rows)
     eng = [r["engage_time_ms"] for r in rows if r.get("engage_time_ms") is not None]
     figs = f"median {sorted(eng)[len(eng) // 2]:.0f}, max {max(eng):.0f}" if eng else "n/a"
     print(f"{rows[0]['case']}: landed {landed} of {len(rows)}; engagement time ms: {figs}")
+    for key in ("kill_to_first_frame_ms", "exec_to_first_override_ms", "kill_to_first_override_ms"):
+        vals = sorted(r[key] for r in rows if r.get(key) is not None)
+        if vals:
+            print(f"  {key}: {vals[0]:.0f}-{vals[-1]:.0f} (median {vals[len(vals) // 2]:.0f}) over {len(vals)} runs")
     return 0
 
 
