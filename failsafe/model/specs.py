@@ -66,7 +66,7 @@ def spec(
     return dataclasses.field(default=default, metadata=meta)
 
 
-def _allowed_text(meta: dict) -> str:
+def allowed_text(meta: dict) -> str:
     parts = []
     if meta.get("choices") is not None:
         parts.append("one of " + ", ".join(repr(c) for c in meta["choices"]))
@@ -84,7 +84,7 @@ def _allowed_text(meta: dict) -> str:
 
 
 def _check_scalar(value: Any, meta: dict, source: str, name: str) -> None:
-    allowed = _allowed_text(meta)
+    allowed = allowed_text(meta)
     if meta.get("choices") is not None and value not in meta["choices"]:
         raise ConfigError(source, name, value, allowed, "is not an allowed choice")
     if isinstance(value, float) and not math.isfinite(value):
@@ -103,7 +103,7 @@ def _check_scalar(value: Any, meta: dict, source: str, name: str) -> None:
 def _convert(value: Any, tp: Any, meta: dict, source: str, name: str) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
-    allowed = _allowed_text(meta)
+    allowed = allowed_text(meta)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -166,7 +166,7 @@ def from_dict(cls: type[T], data: dict, source: str = "<config>", prefix: str = 
         if name not in data:
             if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
                 continue
-            raise ConfigError(source, prefix + name, None, _allowed_text(meta), "is missing")
+            raise ConfigError(source, prefix + name, None, allowed_text(meta), "is missing")
         kwargs[name] = _convert(data[name], hints[name], meta, source, prefix + name)
     obj = cls(**kwargs)
     validate = getattr(obj, "_validate", None)

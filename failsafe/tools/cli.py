@@ -261,6 +261,48 @@ def cmd_mavtool(args) -> int:
     return run_tool(args.tool, args.options)
 
 
+def cmd_config_reference(args) -> int:
+    from failsafe.tools.configref import daemon_reference
+
+    text = daemon_reference()
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text, end="")
+    return 0
+
+
+INIT_FILES = ("failsafe.toml", "failsafe_ardupilot.toml", "failsafe_px4_dds.toml", "flyability.toml", "failsafe.service",
+              "airframes/paper_x.toml", "airframes/paper.toml", "controllers/reduced_attitude.toml", "controllers/paper_pid.toml",
+              "ardupilot/birotor_failsafe.lua", "ardupilot/birotor_failsafe.md")  # fmt: skip
+
+
+def cmd_init(args) -> int:
+    """Copies of the shipped defaults to edit for a real vehicle (the daemon's config reads them relative to itself)."""
+    import shutil
+    from pathlib import Path
+
+    from failsafe.model.resources import data_file
+
+    out = Path(args.dir)
+    clash = [f for f in INIT_FILES if (out / f).exists()]
+    if clash and not args.force:
+        print(
+            f"error: {out}: {', '.join(clash)} exist already (allowed: an empty folder, or --force to overwrite)", file=sys.stderr
+        )
+        return 2
+    for f in INIT_FILES:
+        (out / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(data_file("failsafe", *f.split("/")), out / f)
+        print(f"  {out / f}")
+    print(f"wrote {len(INIT_FILES)} files: edit {out / 'airframes'} to describe your vehicle (failsafe airframe FILE checks it), "
+          f"then failsafe run --config {out / 'failsafe.toml'}")  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from failsafe import __version__
 
@@ -306,6 +348,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--tlog", help="flight log path (default: a new file in the config's tlog_dir)")
     sp.add_argument("--name", help="a name for this flight (e.g. the scenario) in the flight log and plot titles")
     sp.set_defaults(func=cmd_run)
+    sp = sub.add_parser("init", help="copy the shipped config, airframes, gains, systemd unit and Lua script into DIR to edit")
+    sp.add_argument("dir", help="where to write them, e.g. /etc/failsafe")
+    sp.add_argument("--force", action="store_true", help="overwrite files that exist")
+    sp.set_defaults(func=cmd_init)
+    sp = sub.add_parser(
+        "config-reference", help="print every config key with its type, range, unit, default and source (Markdown)"
+    )
+    sp.add_argument("--out", help="write it to this file instead of stdout")
+    sp.set_defaults(func=cmd_config_reference)
     sp = sub.add_parser("inject", help="inject (or clear) a motor failure through MAVSDK: MAV_CMD_INJECT_FAILURE")
     sp.add_argument("--motor", type=int, required=True, help="1-based motor number, 0 for all")
     sp.add_argument("--kind", default="off", help="off (fail the motor) or ok (clear the failure)")

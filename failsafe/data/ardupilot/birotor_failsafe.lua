@@ -38,11 +38,48 @@ local function add(idx, name, default)
   assert(p:init(PREFIX .. name), "BRF: no parameter " .. PREFIX .. name)
   return p
 end
-local BRF_ENABLE = add(1, "ENABLE", 1) -- 0: ignore every command
-local BRF_SYSID = add(2, "SYSID", 1) -- companion system id (it shares the vehicle's, MAVLink convention)
-local BRF_COMPID = add(3, "COMPID", 191) -- companion component id (MAV_COMP_ID_ONBOARD_COMPUTER)
-local BRF_TIMEOUT_MS = add(4, "TIMEOUT_MS", 100) -- ms, outputs revert this long after the last command
-local BRF_PERIOD_MS = add(5, "PERIOD_MS", 1) -- ms between loops; 1 = as often as the scheduler yields (0 busy-spins)
+--[[
+  // @Param: BRF_ENABLE
+  // @DisplayName: Birotor failsafe enable
+  // @Description: Apply the companion computer's motor commands (SET_ACTUATOR_CONTROL_TARGET); 0 ignores every command
+  // @Values: 0:Disabled,1:Enabled
+  // @User: Standard
+--]]
+local BRF_ENABLE = add(1, "ENABLE", 1)
+--[[
+  // @Param: BRF_SYSID
+  // @DisplayName: Birotor failsafe companion system id
+  // @Description: MAVLink system id of the companion whose commands are applied (it shares the vehicle's, MAVLink convention)
+  // @Range: 1 255
+  // @User: Standard
+--]]
+local BRF_SYSID = add(2, "SYSID", 1)
+--[[
+  // @Param: BRF_COMPID
+  // @DisplayName: Birotor failsafe companion component id
+  // @Description: MAVLink component id of the companion whose commands are applied (191 is MAV_COMP_ID_ONBOARD_COMPUTER)
+  // @Range: 1 255
+  // @User: Standard
+--]]
+local BRF_COMPID = add(3, "COMPID", 191)
+--[[
+  // @Param: BRF_TIMEOUT_MS
+  // @DisplayName: Birotor failsafe command timeout
+  // @Description: The motor outputs revert to ArduPilot's this long after the companion's last command
+  // @Units: ms
+  // @Range: 20 1000
+  // @User: Advanced
+--]]
+local BRF_TIMEOUT_MS = add(4, "TIMEOUT_MS", 100)
+--[[
+  // @Param: BRF_PERIOD_MS
+  // @DisplayName: Birotor failsafe loop period
+  // @Description: Time between the script's loops; 1 runs as often as the scheduler yields (0 would busy-spin the scripting thread)
+  // @Units: ms
+  // @Range: 1 20
+  // @User: Advanced
+--]]
+local BRF_PERIOD_MS = add(5, "PERIOD_MS", 1)
 
 mavlink:init(8, 1)
 assert(mavlink:register_rx_msgid(MSGID), "BRF: could not register message 139")
