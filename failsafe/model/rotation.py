@@ -77,3 +77,10 @@ def tilt_deg(q) -> float:
     w, x, y, z = q
     r22 = 1.0 - 2.0 * (x * x + y * y)
     return math.degrees(math.acos(max(-1.0, min(1.0, r22))))
+
+
+def frd_from_ned(q, v_ned) -> tuple[float, float, float]:
+    """A NED vector in FRD body axes: R^T v, with R = :func:`quat_to_rotmat` of ``q``."""
+    r = quat_to_rotmat(q)
+    x, y, z = v_ned
+    return (r[0] * x + r[3] * y + r[6] * z, r[1] * x + r[4] * y + r[7] * z, r[2] * x + r[5] * y + r[8] * z)
