@@ -28,9 +28,9 @@ from sitl.backends.ardupilot_json import (
     ServoPacket,
     load_backend_config,
     parse_servo_packet,
-    servo_to_motor_map,
 )
-from sitl.model.config import NoiseConfig
+from sitl.backends.external import output_map
+from sitl.model.sensors import NoiseConfig
 
 from .conftest import SITL_DATA
 
@@ -128,17 +128,17 @@ def test_frame_rate_sets_the_step(cfg):
 
 def test_pwm_maps_linearly_to_rotor_speed(cfg):
     core = quiet_core(cfg)
-    w_max = core.af.motor_speed_max_rad_s
+    w_max = core.physics.af.motor_speed_max_rad_s
     assert list(core.motor_commands((1000, 2000, 1500, 900) + (0,) * 12)) == pytest.approx([0.0, w_max, w_max / 2, 0.0])
     assert list(core.motor_commands((2500,) * 16)) == pytest.approx([w_max] * 4)
-    hover_pwm = 1000 + 1000 * core.af.hover_motor_speed_quad_rad_s / w_max
+    hover_pwm = 1000 + 1000 * core.physics.af.hover_motor_speed_quad_rad_s / w_max
     assert hover_pwm == pytest.approx(1641.8, abs=0.1)  # BUILD.md measured about 1642 with this map
 
 
 def test_quad_x_motor_order_matches_the_airframe(cfg, paper_airframe):
-    assert servo_to_motor_map(cfg, cfg.load_airframe()) == (0, 1, 2, 3)
+    assert output_map(cfg.motors, cfg.load_airframe()) == (0, 1, 2, 3)
     with pytest.raises(ConfigError, match="motor 1's angle 180"):
-        servo_to_motor_map(cfg, paper_airframe)  # the paper's '+' frame is not ArduPilot's quad-X
+        output_map(cfg.motors, paper_airframe)  # the paper's '+' frame is not ArduPilot's quad-X
 
 
 def test_thrust_climbs_and_a_fall_is_a_crash(cfg):

@@ -17,8 +17,9 @@ from sitl.harness.loopback import (
     sitl_config,
     truth_index,
 )
-from sitl.harness.scenario import MismatchSpec, load_scenario
+from sitl.harness.scenario import load_scenario
 from sitl.model.config import load_sitl_config
+from sitl.model.mismatch import Mismatch
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
 
@@ -42,7 +43,7 @@ def test_rows_match_truth_past_16_s_of_float32_time():
 
 def test_mismatch_is_flown_by_the_sitl_and_not_told_to_the_daemon(tmp_path):
     sc = scenario("hover_failure")
-    sc = dataclasses.replace(sc, mismatch=MismatchSpec(mass_scale=1.1, inertia_scale=(1.2, 0.8, 1.0)))
+    sc = dataclasses.replace(sc, mismatch=Mismatch(mass_scale=1.1, inertia_scale=(1.2, 0.8, 1.0)))
     path = sitl_config(sc, Ports(1, 2, 3, 4), tmp_path)
     plant = load_sitl_config(path).load_airframe()
     model = sc.load_airframe()

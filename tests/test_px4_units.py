@@ -120,9 +120,10 @@ def test_topic_names_follow_px4_namespaces():
 def test_wind_changes_at_run_time_and_bad_wind_is_refused(cfg):
     core = core_for(cfg)
     core.set_wind([3.0, 2.0, 0.0], 1.0)
-    assert list(core.wind_ned) == [3.0, 2.0, 0.0] and core.sitl.wind.gust_sd_m_s == 1.0
+    assert list(core.physics.wind.mean_ned_m_s) == [3.0, 2.0, 0.0] and core.physics.wind.gust_sd_m_s == 1.0
+    assert core.physics.sitl.wind.gust_sd_m_s == 1.0  # a reset keeps it
     core.step()
-    assert np.linalg.norm(core.gust_ned) > 0.0  # gusts are drawn from now on
+    assert np.linalg.norm(core.physics.wind.gust_ned_m_s) > 0.0  # gusts are drawn from now on
     with pytest.raises(ValueError, match="wind_ned_m_s"):
         core.set_wind([3.0, 2.0], 0.0)
     with pytest.raises(ValueError, match="gust_sd_m_s"):
@@ -226,7 +227,7 @@ def test_a_crash_impact_does_not_overflow_the_simulator_messages(cfg):
 
     core = core_for(cfg)
     core.accel_period_ned = np.array([2000.0, -2000.0, 2000.0])
-    core.plant.x[3:6] = [400.0, -400.0, 400.0]  # m/s, beyond the int16 cm/s fields too
+    core.physics.plant.x[3:6] = [400.0, -400.0, 400.0]  # m/s, beyond the int16 cm/s fields too
     enc = mavlink2.MAVLink(None, srcSystem=1, srcComponent=51)
     for k in range(25):  # HIL_GPS and HIL_STATE_QUATERNION both due within 25 steps
         core.step_index = k

@@ -12,7 +12,8 @@ from failsafe.control.controllers import DEFAULT_CONTROLLER, NonFiniteInput, Veh
 from failsafe.control.planner import Sample
 from failsafe.model.airframe import load_airframe
 from sitl.harness.offline import run_offline
-from sitl.harness.scenario import MismatchSpec, StartSpec, load_scenario
+from sitl.harness.scenario import StartSpec, load_scenario
+from sitl.model.mismatch import Mismatch
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
 
@@ -71,14 +72,14 @@ def test_large_initial_disturbance():
 
 @pytest.mark.parametrize("mass_scale", [0.9, 1.1])
 def test_mass_mismatch(mass_scale):
-    r, _ = fly("case_a", mismatch=MismatchSpec(mass_scale=mass_scale))
+    r, _ = fly("case_a", mismatch=Mismatch(mass_scale=mass_scale))
     assert r["outcome"] == "landed"
     assert r["max_position_error_m"] <= 0.05
 
 
 @pytest.mark.parametrize("corner", list(itertools.product((0.8, 1.2), repeat=3)))
 def test_inertia_mismatch_every_corner(corner):
-    r, _ = fly("case_a", mismatch=MismatchSpec(inertia_scale=corner))
+    r, _ = fly("case_a", mismatch=Mismatch(inertia_scale=corner))
     assert r["outcome"] == "landed"
     assert r["max_position_error_m"] <= 0.005
 
@@ -92,7 +93,7 @@ def test_every_failed_motor_both_frames(airframe, motor):
 
 
 def transient(delay_s, motor_tau_s=None):
-    mm = MismatchSpec() if motor_tau_s is None else MismatchSpec(motor_time_constant_up_s=motor_tau_s)
+    mm = Mismatch() if motor_tau_s is None else Mismatch(motor_time_constant_up_s=motor_tau_s)
     return fly("hover_transient", start=StartSpec(pos_ned_m=(0.0, 0.0, -5.0), reaction_delay_s=delay_s), mismatch=mm)[0]
 
 

@@ -313,7 +313,7 @@ def test_gusts_have_the_configured_spread(base_cfg):
     g = []
     for _ in range(20000):
         v.step()
-        g.append(v.gust_ned.copy())
+        g.append(v.wind.gust_ned_m_s.copy())
     assert np.std(g) == pytest.approx(2.0, rel=0.2)
 
 

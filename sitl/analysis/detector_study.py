@@ -23,9 +23,13 @@ import numpy as np
 from failsafe.core.model_detector import ModelDetector
 from failsafe.core.settings import ModelDetectionSettings
 from failsafe.model.airframe import Airframe
-from failsafe.model.rotation import quat_from_euler, quat_to_rotmat
+from failsafe.model.rotation import quat_from_euler
 from sitl.model.config import AutopilotConfig
-from sitl.model.physics import E_WIND, H_LIMIT, H_SCALE, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, Plant, State
+from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, UNDRIVEN, apply_health
+from sitl.model.mismatch import Mismatch
+from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
+from sitl.model.wind import Wind, WindConfig
 from sitl.vehicle.autopilot import Measurement, QuadController
 
 PHYSICS_DT_S = 0.001
@@ -70,14 +74,12 @@ class Harness:
     ):
         self.model = model
         self.flight = flight
-        changes = {
-            "mass_kg": model.mass_kg * flight.mass_scale,
-            "inertia_diag_kg_m2": tuple(v * flight.inertia_scale for v in model.inertia_diag_kg_m2),
-        }
-        if flight.motor_time_constant_up_s is not None:
-            changes["motor_time_constant_up_s"] = flight.motor_time_constant_up_s
-            changes["motor_time_constant_down_s"] = flight.motor_time_constant_down_s or flight.motor_time_constant_up_s
-        self.plant_af = dataclasses.replace(model, **changes)
+        self.plant_af = Mismatch(
+            mass_scale=flight.mass_scale,
+            inertia_scale=(flight.inertia_scale,) * 3,
+            motor_time_constant_up_s=flight.motor_time_constant_up_s,
+            motor_time_constant_down_s=flight.motor_time_constant_down_s,
+        ).plant_airframe(model)
         self.n_sub = int(round(1.0 / flight.imu_hz / PHYSICS_DT_S))
         self.dt = self.n_sub * PHYSICS_DT_S
         self.ctrl = QuadController(model, gains, self.dt)
@@ -91,18 +93,20 @@ class Harness:
             np.array(omega_frd_rad_s, float),
             np.full(4, wq),
         )
-        self.env = Environment(wind_ned_m_s=tuple(flight.wind_ned_m_s), linear_drag_n_s_m=LINEAR_DRAG_N_S_M)
+        wind = WindConfig(tuple(flight.wind_ned_m_s), LINEAR_DRAG_N_S_M, flight.gust_sd_m_s, GUST_TIME_CONSTANT_S)
+        self.env = wind.environment(ground_down_m=None)  # in the air: no ground
         self.plant = Plant(self.plant_af, s0, env=self.env, dt_s=PHYSICS_DT_S)
         # the harness stamps each command when it takes effect (as PX4 does), not as the SITL does
         self.detector = ModelDetector(dataclasses.replace(settings, command_delay_s=0.0), model)
         noise_seq, gust_seq, fail_seq = np.random.SeedSequence(seed).spawn(3)
+        # the IMU's noise; the link's losses draw from the same generator after each sample's noise
         self.rng = np.random.default_rng(noise_seq)
-        self.gust_rng = np.random.default_rng(gust_seq)
+        self.imu_noise = WhiteNoise(
+            NoiseLayout([("accel", 3, flight.accel_sd_m_s2), ("gyro", 3, flight.gyro_sd_rad_s)]), self.rng
+        )
+        self.wind = Wind.from_config(wind, np.random.default_rng(gust_seq))  # gusts held over each IMU period
         self.fail_rng = np.random.default_rng(fail_seq)
-        self.wind = np.array(flight.wind_ned_m_s, float)
-        self.gust = np.zeros(3)
-        self.gust_phi = math.exp(-self.dt / GUST_TIME_CONSTANT_S)
-        self.gust_drive = flight.gust_sd_m_s * math.sqrt(1.0 - self.gust_phi**2)
+        self.accel = MeanAcceleration(self.plant.x[X_VEL : X_VEL + 3])
         self.t_us = 0
         self.cmd = (wq / model.motor_speed_max_rad_s,) * 4
         self.failed: tuple[int, str, float] | None = None  # motor, kind, time
@@ -113,21 +117,19 @@ class Harness:
         return tuple(float(np.float32(x)) for x in v) if self.flight.float32 else tuple(v)
 
     def _fail(self, motor: int, kind: str) -> None:
-        h = self.plant.health
-        if kind == "motor_off":
-            h[motor - 1, H_LIMIT] = 0.0  # the ESC stops driving it: it coasts down with the spin-down lag
-        else:
-            h[motor - 1, H_SCALE] = 0.0  # propeller gone: no thrust, no drag torque
+        # motor_off: the ESC stops driving it, it coasts down with the spin-down lag; propeller_loss: no
+        # thrust, no drag torque at once (the bare motor follows its command)
+        health = {MOTOR_OFF: UNDRIVEN, PROPELLER_LOSS: PROPELLER_LOSS}[kind]
+        apply_health(self.plant, [health if i == motor - 1 else None for i in range(4)])
         self.failed = (motor, kind, self.plant.time_s)
 
     def step(self, pos_sp, vel_ff, yaw_sp=0.0, fail: tuple[int, str] | None = None) -> None:
         """One IMU period: command, physics (with the failure at a random step), then the sample."""
         x = self.plant.x
-        self.gust = self.gust_phi * self.gust + self.gust_drive * self.gust_rng.standard_normal(3)
-        self.plant.env[E_WIND : E_WIND + 3] = self.wind + self.gust
+        self.wind.blow(self.plant.env, self.dt)
         w_max = self.model.motor_speed_max_rad_s
         w_cmd = [c * w_max for c in self.cmd]
-        v0 = x[X_VEL : X_VEL + 3].copy()
+        self.accel.start(x[X_VEL : X_VEL + 3])
         if fail is not None:
             k = int(self.fail_rng.integers(0, self.n_sub))
             self.plant.advance(w_cmd, k)
@@ -137,16 +139,10 @@ class Harness:
             self.plant.advance(w_cmd, self.n_sub)
         self.t_us += int(round(self.dt * 1e6))
         t = self.t_us * 1e-6
-        accel = (x[X_VEL : X_VEL + 3] - v0) / self.dt
-        r = quat_to_rotmat(x[X_QUAT : X_QUAT + 4])
-        fx, fy, fz = accel[0], accel[1], accel[2] - self.model.gravity_m_s2
-        n = self.rng.standard_normal(6)
-        sf = (
-            r[0] * fx + r[3] * fy + r[6] * fz + self.flight.accel_sd_m_s2 * n[0],
-            r[1] * fx + r[4] * fy + r[7] * fz + self.flight.accel_sd_m_s2 * n[1],
-            r[2] * fx + r[5] * fy + r[8] * fz + self.flight.accel_sd_m_s2 * n[2],
-        )
-        gyro = tuple(float(x[X_OMEGA + i]) + self.flight.gyro_sd_rad_s * n[3 + i] for i in range(3))
+        accel = self.accel.end(x[X_VEL : X_VEL + 3], self.dt)
+        n = self.imu_noise.draw()
+        sf = n.add("accel", specific_force_frd(x[X_QUAT : X_QUAT + 4], accel, self.model.gravity_m_s2))
+        gyro = n.add("gyro", x[X_OMEGA : X_OMEGA + 3])
         t_imu = self.t_us * 1e-6
         lost_imu, lost_out = (self.flight.loss_fraction > 0.0 and self.rng.random() < self.flight.loss_fraction for _ in range(2))
         if not lost_imu:

@@ -21,16 +21,16 @@ answers, and never slower than real time.  A strict wait does not work in OFFBOA
 uXRCE-DDS client reads those in PX4 (= our) time, so each step would wait out its timeout (measured
 with a 0.5 s timeout: 0.044 s of sim time in 2 s of wall time).
 
-The core, :class:`Px4Physics`, is :class:`sitl.backends.ardupilot_json.JsonPhysics` (the Plant with physical
-gyroscopics, ground contact and motor lag, the noise, wind and gusts of ``sitl/data/sitl.toml``, the
-touchdown classification) fed with PX4's normalised outputs instead of PWMs, plus the sensor
-models PX4 needs (magnetometer, barometer, GPS).  A failed motor is off in the physics: no thrust,
-no drag torque, the rotor spins down (``--fail-at``, ``--fail-motor`` or the control port).
+The core, :class:`Px4Physics`, drives the backends' shared :class:`sitl.backends.external.ExternalPhysics`
+(the Plant with physical gyroscopics, ground contact and motor lag, the wind and gusts of
+``sitl/data/sitl.toml``, the touchdown classification) with PX4's normalised outputs, and makes the
+sensors PX4 needs of its state (:mod:`sitl.model.sensors`: accelerometer, gyro, magnetometer, barometer,
+GPS, with the SITL's noise).  A failed motor is off in the physics: no thrust, no drag torque, the rotor
+spins down (``--fail-at``, ``--fail-motor`` or the control port).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import select
 import signal
@@ -38,28 +38,39 @@ import socket
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from failsafe.model.airframe import Airframe, load_airframe
-from failsafe.model.resources import data_file, resolve
-from failsafe.model.rotation import quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from failsafe.model.airframe import Airframe
+from failsafe.model.resources import data_file
+from failsafe.model.rotation import frd_from_ned, tilt_deg
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
-from sitl.backends.ardupilot_json import (
-    JsonBackendConfig,
-    JsonLinkConfig,
-    JsonPhysics,
-    PwmConfig,
+from sitl.backends.external import (
+    NOISE_STREAM_PX4,
+    BackendFiles,
+    BackendLinkConfig,
+    ExternalBackend,
+    ExternalPhysics,
     ServoMotor,
-    _host_port,
+    add_common_cli,
+    answer_control,
+    bind_control,
+    check_seed_and_instance,
+    finish_cli,
+    host_port,
+    load_for_cli,
+    log_to_stderr,
+    motor_control,
+    output_map,
     parse_fail_at,
 )
 from sitl.model import geodesy
-from sitl.model.config import SitlConfig, load_sitl_config
+from sitl.model.config import SitlConfig
 from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL
+from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
 
 DEFAULT_CONFIG = data_file("sitl", "px4", "px4_sim.toml")
 
@@ -82,12 +93,6 @@ PX4_QUAD_X = (
 
 
 # ---- configuration -----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Px4LinkConfig:
-    bind_host: str = spec()
-    base_port: int = spec(ge=1, le=65535)
 
 
 @dataclass(frozen=True)
@@ -117,19 +122,13 @@ class Px4SensorsConfig:
 
 
 @dataclass(frozen=True)
-class Px4SimConfig:
+class Px4SimConfig(BackendFiles):
     sitl: str = spec()
     airframe: str = spec()
-    link: Px4LinkConfig = spec()
+    link: BackendLinkConfig = spec()
     rates: Px4RatesConfig = spec()
     sensors: Px4SensorsConfig = spec()
     base_dir: str = spec(default=".")
-
-    def load_sitl(self) -> SitlConfig:
-        return load_sitl_config(resolve(self.sitl, self.base_dir))
-
-    def load_airframe(self) -> Airframe:
-        return load_airframe(resolve(self.airframe, self.base_dir))
 
 
 def load_px4_sim_config(path: str | Path = DEFAULT_CONFIG) -> Px4SimConfig:
@@ -144,7 +143,7 @@ def pressure_hpa(alt_amsl_m: float) -> float:
 # ---- the pure core -----------------------------------------------------------------------
 
 
-class Px4Physics(JsonPhysics):
+class Px4Physics(ExternalBackend):
     """The vehicle behind PX4's HIL interface: :meth:`step` per sensor period, :meth:`messages` after it.
 
     Motor i (airframe numbering) is driven by ``controls[i-1]``: 0..1 maps linearly onto 0..w_max,
@@ -153,40 +152,29 @@ class Px4Physics(JsonPhysics):
 
     def __init__(self, cfg: Px4SimConfig, sitl: SitlConfig, airframe: Airframe, *, seed: int | None = None):
         self.px4 = cfg
-        backend = JsonBackendConfig(
-            sitl=cfg.sitl,
-            airframe=cfg.airframe,
-            link=JsonLinkConfig(bind_host=cfg.link.bind_host, base_port=cfg.link.base_port),
-            pwm=PwmConfig(min_us=1000, max_us=2000),  # unused: motor_commands below takes PX4's 0..1 outputs
-            motors=PX4_QUAD_X,
-            base_dir=cfg.base_dir,
-        )
-        super().__init__(backend, sitl, airframe, seed=seed)
-        self.sensor_rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(3)[2])
+        self.servo_of_motor = output_map(PX4_QUAD_X, airframe, "PX4 quad-X outputs")
+        self.physics = ExternalPhysics(sitl, airframe, seed=seed, noise_stream=NOISE_STREAM_PX4)
+        sp, sv, sa, sw, sf = sitl.noise.sd
+        sens = cfg.sensors
+        # one HIL_SENSOR's draws, in order; HIL_GPS's velocity draws three more when it is due
+        layout = NoiseLayout([("accel", 3, sf), ("gyro", 3, sw), ("att", 3, sa), ("mag", 3, sens.mag_noise_sd_gauss),
+                              ("baro", 1, sens.baro_noise_sd_m), ("gps_pos", 3, sp)])  # fmt: skip
+        self.noise = WhiteNoise(layout, self.physics.noise_rng)
+        self.gps_vel_noise = WhiteNoise(NoiseLayout([("vel", 3, sv)]), self.physics.noise_rng)
         self.step_index = 0
         self.armed = False
         self.controls = (0.0,) * 16
-        self.accel_period_ned = np.zeros(3)
+        self.motor_cmd_rad_s = np.zeros(4)
+        self.accel_period_ned = np.zeros(3)  # mean NED acceleration over the last sensor period, m/s^2
+        self._period_accel = MeanAcceleration(self.physics.x[X_VEL : X_VEL + 3])
 
     def motor_commands(self, controls) -> np.ndarray:
         out = self.motor_cmd_rad_s
+        w_max = self.physics.w_max
         for i, ch in enumerate(self.servo_of_motor):
             u = float(controls[ch]) if ch < len(controls) else 0.0
-            out[i] = self.w_max * (min(max(u, 0.0), 1.0) if math.isfinite(u) else 0.0)
+            out[i] = w_max * (min(max(u, 0.0), 1.0) if math.isfinite(u) else 0.0)
         return out
-
-    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float) -> None:
-        """Change the constant wind (m/s, NED) and the gusts' standard deviation (m/s) from now on."""
-        if len(wind_ned_m_s) != 3 or not all(
-            isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 30.0 for v in wind_ned_m_s
-        ):
-            raise ValueError(f"wind_ned_m_s = {wind_ned_m_s!r} (allowed: 3 numbers, each -30..30 m/s)")
-        if not (isinstance(gust_sd_m_s, (int, float)) and 0.0 <= gust_sd_m_s <= 10.0):
-            raise ValueError(f"gust_sd_m_s = {gust_sd_m_s!r} (allowed: 0..10 m/s)")
-        self.wind_ned = np.array(wind_ned_m_s, float)
-        self.sitl = replace(self.sitl, wind=replace(self.sitl.wind, wind_ned_m_s=tuple(float(v) for v in wind_ned_m_s),
-                                                    gust_sd_m_s=float(gust_sd_m_s)))  # fmt: skip
-        self.events.append(f"t={self.t_s:.3f}s wind {list(self.wind_ned)} m/s, gusts {gust_sd_m_s} m/s")
 
     def set_controls(self, controls, armed: bool) -> None:
         if len(controls) < 4:
@@ -196,45 +184,38 @@ class Px4Physics(JsonPhysics):
 
     def step(self) -> None:
         """One sensor period of physics (``physics_substeps`` Plant steps) with the last outputs PX4 sent."""
-        self.pwm_us = self.controls  # JsonPhysics._step passes self.pwm_us to motor_commands
+        p = self.physics
         n = self.px4.rates.physics_substeps
-        v0 = self.plant.x[X_VEL : X_VEL + 3].copy()
-        t0 = self.t_ns
+        self._period_accel.start(p.x[X_VEL : X_VEL + 3])
+        t0 = p.t_ns
         for _ in range(n):
-            self._step(self.px4.rates.sensor_rate_hz * n)
-        self.accel_period_ned = (self.plant.x[X_VEL : X_VEL + 3] - v0) / ((self.t_ns - t0) * 1e-9)
+            p.step(self.px4.rates.sensor_rate_hz * n, self.motor_commands(self.controls))
+        self.accel_period_ned = self._period_accel.end(p.x[X_VEL : X_VEL + 3], (p.t_ns - t0) * 1e-9)
         self.step_index += 1
-        self.counters["frames"] += 1
+        p.counters["frames"] += 1
 
     @property
     def time_usec(self) -> int:
-        return self.t_ns // 1000
+        return self.physics.t_ns // 1000
 
     def geodetic(self, pos_ned_m) -> tuple[float, float, float]:
-        vc = self.sitl.vehicle
+        vc = self.physics.sitl.vehicle
         return geodesy.geodetic(vc.origin_lat_deg, vc.origin_lon_deg, vc.origin_alt_amsl_m, pos_ned_m)
 
     def messages(self) -> list:
         """The MAVLink messages due after the current step (HIL_SENSOR always; baro, GPS, state at their rates)."""
         rates, sens = self.px4.rates, self.px4.sensors
-        x = self.plant.x
+        x = self.physics.x
         n = self.step_index
-        sp, sv, sa, sw, sf = self.noise_sd
-        r = self.sensor_rng.standard_normal(16)
+        r = self.noise.draw()
         q = (float(x[X_QUAT]), float(x[X_QUAT + 1]), float(x[X_QUAT + 2]), float(x[X_QUAT + 3]))
-        rt = quat_to_rotmat(q)
         a = self.accel_period_ned
-        fx, fy, fz = float(a[0]), float(a[1]), float(a[2]) - self.af.gravity_m_s2
-        acc = [rt[0] * fx + rt[3] * fy + rt[6] * fz, rt[1] * fx + rt[4] * fy + rt[7] * fz, rt[2] * fx + rt[5] * fy + rt[8] * fz]
-        acc = [acc[i] + sf * r[i] for i in range(3)]
-        gyro = [float(x[X_OMEGA + i]) + sw * r[3 + i] for i in range(3)]
-        qm = quat_multiply(q, quat_from_rotvec((sa * r[6], sa * r[7], sa * r[8]))) if sa > 0.0 else q
-        rm = quat_to_rotmat(qm)
-        mx, my, mz = sens.mag_ned_gauss
-        mag = [rm[i] * mx + rm[3 + i] * my + rm[6 + i] * mz + sens.mag_noise_sd_gauss * r[9 + i] for i in range(3)]
+        acc = r.add("accel", specific_force_frd(q, a, self.physics.af.gravity_m_s2))
+        gyro = r.add("gyro", x[X_OMEGA : X_OMEGA + 3])
+        mag = r.add("mag", frd_from_ned(r.turn("att", q), sens.mag_ned_gauss))
         fields = FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG
         lat, lon, alt = self.geodetic(x[X_POS : X_POS + 3])
-        baro_alt = alt + sens.baro_noise_sd_m * r[12]
+        (baro_alt,) = r.add("baro", (alt,))
         if n % (rates.sensor_rate_hz // rates.baro_rate_hz) == 0:
             fields |= FIELDS_BARO
         temp = sens.temperature_degc - 0.0065 * alt
@@ -244,9 +225,8 @@ class Px4Physics(JsonPhysics):
             )
         ]
         if n % (rates.sensor_rate_hz // rates.gps_rate_hz) == 0:
-            pn = [float(x[X_POS + i]) + sp * r[13 + i] for i in range(3)]
-            glat, glon, galt = self.geodetic(pn)
-            vn = [float(x[X_VEL + i]) + sv * self.sensor_rng.standard_normal() for i in range(3)]
+            glat, glon, galt = self.geodetic(r.add("gps_pos", x[X_POS : X_POS + 3]))
+            vn = self.gps_vel_noise.draw().add("vel", x[X_VEL : X_VEL + 3])
             ground = math.hypot(vn[0], vn[1])
             cog = int(round(math.degrees(math.atan2(vn[1], vn[0])) % 360.0 * 100)) % 36000 if ground > 0.2 else 65535
             out.append(
@@ -269,7 +249,7 @@ class Px4Physics(JsonPhysics):
                 )  # fmt: skip
             )
         if rates.state_rate_hz and n % (rates.sensor_rate_hz // rates.state_rate_hz) == 0:
-            mg = 1000.0 / self.af.gravity_m_s2
+            mg = 1000.0 / self.physics.af.gravity_m_s2
             out.append(
                 mavlink2.MAVLink_hil_state_quaternion_message(
                     self.time_usec,
@@ -293,9 +273,7 @@ class Px4Physics(JsonPhysics):
         return out
 
     def status(self) -> dict:
-        st = super().status()
-        st.pop("motor_pwm_us", None)
-        st["motor_controls"] = [self.controls[ch] for ch in self.servo_of_motor]
+        st = self.physics.status(head={}, outputs={"motor_controls": [self.controls[ch] for ch in self.servo_of_motor]})
         st["armed"] = self.armed
         st["time_usec"] = self.time_usec
         return st
@@ -310,8 +288,7 @@ def _i16(v: float) -> int:
     return max(-32767, min(32767, int(round(v))))
 
 
-def _log(text: str) -> None:
-    print(f"px4-sim: {text}", file=sys.stderr, flush=True)
+_log = log_to_stderr("px4-sim")
 
 
 class _Io:
@@ -334,11 +311,7 @@ def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
         st["actuator_messages"] = io.received
         return st
     if cmd == "motor":
-        motor, failed = req.get("motor"), req.get("failed")
-        if not isinstance(failed, bool):
-            return {"error": f"failed = {failed!r} (allowed: true or false)"}
-        core.set_failed(motor, failed)
-        return {"ok": True, "failed_motors": [i + 1 for i, f in enumerate(core.failed) if f], "sim_time_s": core.t_s}
+        return motor_control(core.physics, req)
     if cmd == "wind":
         try:
             core.set_wind(req.get("wind_ned_m_s"), req.get("gust_sd_m_s", 0.0))
@@ -388,15 +361,7 @@ def serve(
         lsock.close()
         raise OSError(f"cannot bind the simulator port {bind[0]}:{bind[1]}: {exc}") from None
     lsock.listen(1)
-    ctrl = None
-    if control_bind is not None:
-        ctrl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            ctrl.bind(control_bind)
-        except OSError as exc:
-            lsock.close()
-            ctrl.close()
-            raise OSError(f"cannot bind the control port {control_bind[0]}:{control_bind[1]}: {exc}") from None
+    ctrl = bind_control(control_bind, lsock)
     stop: list[int] = []
     old = {s: signal.signal(s, lambda signum, _f: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     io = _Io()
@@ -407,20 +372,13 @@ def serve(
     timeout_s = core.px4.rates.lockstep_wait_s
     core.counters.update(late_steps=0, bad_messages=0)
 
-    def handle_ctrl() -> None:
-        data, addr = ctrl.recvfrom(4096)
-        try:
-            req = json.loads(data)
-            rep = _control(core, io, req) if isinstance(req, dict) else {"error": "request is not a JSON object"}
-        except (ValueError, TypeError) as exc:
-            rep = {"error": str(exc)}
+    def drain() -> None:
         for e in core.events:
             _log(e)
         core.events.clear()
-        try:
-            ctrl.sendto(json.dumps(rep).encode(), addr)
-        except OSError as exc:
-            _log(f"control reply to {addr} failed: {exc}")
+
+    def handle_ctrl() -> None:
+        answer_control(ctrl, lambda req: _control(core, io, req), drain, _log)
 
     got_first = False
 
@@ -488,9 +446,7 @@ def serve(
             if fail_at is not None and core.t_s >= fail_at[1]:
                 core.set_failed(fail_at[0], True)
                 fail_at = None
-            for e in core.events:
-                _log(e)
-            core.events.clear()
+            drain()
             try:
                 conn.sendall(b"".join(m.pack(mav) for m in core.messages()))
             except OSError as exc:  # PX4 gone (shutdown or killed)
@@ -561,18 +517,14 @@ def serve(
 
 def cmd_px4_sim(args) -> int:
     cfg = load_px4_sim_config(args.config or DEFAULT_CONFIG)
-    sitl = load_sitl_config(args.sitl) if args.sitl else cfg.load_sitl()
-    af = load_airframe(args.airframe) if args.airframe else cfg.load_airframe()
-    if args.seed is not None and not 0 <= args.seed <= 2**32 - 1:
-        raise ConfigError("--seed", "seed", args.seed, "0..4294967295", "is out of range")
-    if not 0 <= args.instance <= 100:
-        raise ConfigError("--instance", "instance", args.instance, "0..100 (px4 -i N)", "is out of range")
+    sitl, af = load_for_cli(args, cfg)
+    check_seed_and_instance(args, "px4 -i N")
     core = Px4Physics(cfg, sitl, af, seed=args.seed)
     for m in args.fail_motor or ():
         core.set_failed(m, True)
     fail_at = parse_fail_at(args.fail_at)
     bind = (args.bind or cfg.link.bind_host, cfg.link.base_port + args.instance)
-    control = _host_port(args.control, "--control") if args.control else None
+    control = host_port(args.control, "--control") if args.control else None
     _log(
         f"airframe {af.name}, gyroscopics {sitl.vehicle.gyroscopics}, seed {core.seed}, wind {list(sitl.wind.wind_ned_m_s)} m/s "
         f"gusts {sitl.wind.gust_sd_m_s} m/s, {cfg.rates.sensor_rate_hz} Hz lockstep, outputs 1..4 -> motors 1..4, "
@@ -583,27 +535,13 @@ def cmd_px4_sim(args) -> int:
     except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    _log(f"stopped at sim {final['sim_time_s']:.2f} s, counters {final['counters']}, touchdowns {len(final['touchdowns'])}")
-    if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(final, indent=2) + "\n")
-    return 0
+    return finish_cli(final, args, _log)
 
 
 def add_cli(sub) -> None:
     """Register ``sitl px4-sim`` on the ``sitl`` command's subparsers."""
     p = sub.add_parser("px4-sim", help="our physics as PX4 SITL's simulator (simulator_mavlink, TCP 4560 + instance, lockstep)")
     p.add_argument("--config", help="simulator config TOML (default: sitl/data/px4/px4_sim.toml)")
-    p.add_argument("--airframe", help="airframe TOML instead of the config's")
-    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts, seed, gyroscopics) instead of the config's")
-    p.add_argument("--instance", type=int, default=0, help="PX4 instance (px4 -i N): listen on TCP base_port + N")
-    p.add_argument("--bind", help="host to listen on (default: the config's, 127.0.0.1)")
+    add_common_cli(p, instance_help="PX4 instance (px4 -i N): listen on TCP base_port + N")
     p.add_argument("--control", metavar="HOST:PORT", help="UDP JSON control/status port (status, motor failure, controls log)")
-    p.add_argument("--seed", type=int, help="noise/gust seed instead of the SITL config's")
-    p.add_argument(
-        "--fail-motor", type=int, action="append", metavar="N", help="airframe motor N is off in the physics from the start"
-    )
-    p.add_argument("--fail-at", metavar="MOTOR@SIM_S", help="turn airframe motor MOTOR off in the physics at sim time SIM_S")
-    p.add_argument("--duration", type=float, help="stop after this many seconds of sim time")
-    p.add_argument("--report", help="write the final status (JSON) here on exit")
     p.set_defaults(func=cmd_px4_sim)

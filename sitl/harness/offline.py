@@ -9,7 +9,6 @@ the motors stop.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections import deque
@@ -23,28 +22,15 @@ from failsafe.control.planner import PEAK_VELOCITY_FACTOR, Line, Plan
 from failsafe.model.airframe import Airframe
 from failsafe.model.record import FlightRecord
 from failsafe.model.resources import data_file
-from failsafe.model.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from failsafe.model.rotation import quat_from_euler, tilt_deg
 from sitl.harness.metrics import tracking_metrics
 from sitl.harness.scenario import Scenario
 from sitl.model.config import load_sitl_config
-from sitl.model.physics import (
-    E_WIND,
-    H_LIMIT,
-    X_OMEGA,
-    X_POS,
-    X_QUAT,
-    X_VEL,
-    Environment,
-    Plant,
-    State,
-)
-from sitl.model.touchdown import (  # noqa: F401 - re-exported for existing callers
-    LANDED_MAX_TILT_DEG,
-    LANDED_MAX_VERTICAL_SPEED_M_S,
-    Touchdown,
-    classify_touchdown,
-    gear_contact,
-)
+from sitl.model.failures import UNDRIVEN, apply_health
+from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.sensors import WhiteNoise
+from sitl.model.touchdown import Ground, Touchdown
+from sitl.model.wind import Wind
 from sitl.vehicle.autopilot import Autopilot, Measurement
 
 SITL_CONFIG = data_file("sitl", "sitl.toml")
@@ -54,19 +40,8 @@ TIMEOUT_MARGIN_S = 10.0
 
 
 def plant_airframe(model: Airframe, sc: Scenario) -> Airframe:
-    """The airframe the physics flies: the controller's model with the scenario's mismatch."""
-    mm = sc.mismatch
-    changes = {
-        "mass_kg": model.mass_kg * mm.mass_scale,
-        "inertia_diag_kg_m2": tuple(i * s for i, s in zip(model.inertia_diag_kg_m2, mm.inertia_scale)),
-    }
-    if mm.motor_time_constant_up_s is not None:
-        changes["motor_time_constant_up_s"] = mm.motor_time_constant_up_s
-        down = mm.motor_time_constant_down_s
-        changes["motor_time_constant_down_s"] = mm.motor_time_constant_up_s if down is None else down
-    elif mm.motor_time_constant_down_s is not None:
-        raise ValueError("mismatch.motor_time_constant_down_s needs mismatch.motor_time_constant_up_s too")
-    return dataclasses.replace(model, **changes)
+    """The airframe the physics flies: the controller's model with the scenario's [mismatch]."""
+    return sc.mismatch.plant_airframe(model)
 
 
 def _sitl_config(path: Path):
@@ -80,44 +55,19 @@ def _sitl_config_at(path: str, _mtime_ns: int):
 
 
 class Sensor:
-    """Truth plus white noise per channel (variances from the scenario)."""
+    """Truth plus white noise per channel (the scenario's [noise], seeded from its seed)."""
 
     def __init__(self, sc: Scenario):
-        n = sc.noise
-        self.sd = (
-            math.sqrt(n.pos_variance_m2),
-            math.sqrt(n.vel_variance_m2_s2),
-            math.sqrt(n.att_variance_rad2),
-            math.sqrt(n.omega_variance_rad2_s2),
-        )
-        self.rng = np.random.default_rng(sc.seed)
-        sp, sv, sa, sw = self.sd
-        # position, velocity and body rates: state index, noise draw index and sd per channel
-        self._x_sel = np.r_[X_POS : X_POS + 3, X_VEL : X_VEL + 3, X_OMEGA : X_OMEGA + 3]
-        self._r_sel = np.r_[0:6, 9:12]
-        self._sd = np.array([sp] * 3 + [sv] * 3 + [sw] * 3)
+        self.noise = WhiteNoise(sc.noise.layout(), np.random.default_rng(sc.seed))
 
     def measure(self, x: np.ndarray) -> VehicleState:
-        # whole-vector numpy arithmetic, then Python floats: per element the same IEEE
-        # operations (truth + sd * draw) as the scalar form, without numpy scalars downstream
-        sa = self.sd[2]
-        r = self.rng.standard_normal(12)
-        y = (x[self._x_sel] + self._sd * r[self._r_sel]).tolist()
-        q = tuple(x[X_QUAT : X_QUAT + 4].tolist())
-        if sa > 0.0:
-            q = quat_multiply(q, quat_from_rotvec(tuple((sa * r[6:9]).tolist())))
-        return VehicleState((y[0], y[1], y[2]), (y[3], y[4], y[5]), q, (y[6], y[7], y[8]))
-
-
-def _lowest_down_m(xs: list, gear_xy_m: tuple, gear_height_m: float) -> float:
-    """sitl.model.touchdown.lowest_point_down_m on the state as Python floats, the gear points
-    given once: the same operations in the same order, so the same value."""
-    r = quat_to_rotmat(xs[X_QUAT : X_QUAT + 4])
-    z = xs[X_POS + 2]
-    deepest = z
-    for bx, by in gear_xy_m:
-        deepest = max(deepest, z + r[6] * bx + r[7] * by + r[8] * gear_height_m)
-    return deepest
+        n = self.noise.draw()
+        return VehicleState(
+            n.add("pos", x[X_POS : X_POS + 3]),
+            n.add("vel", x[X_VEL : X_VEL + 3]),
+            n.turn("att", x[X_QUAT : X_QUAT + 4]),
+            n.add("omega", x[X_OMEGA : X_OMEGA + 3]),
+        )
 
 
 def landing_descent(site_ned_m, airframe: Airframe, sc: Scenario) -> Line:
@@ -188,22 +138,15 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
         np.array(st.omega_frd_rad_s, float),
         np.array(motors0, float),
     )
-    wind = sc.wind
-    env = Environment(
-        wind_ned_m_s=tuple(wind.wind_ned_m_s),
-        linear_drag_n_s_m=wind.linear_drag_n_s_m,
-        ground=True,
-        ground_down_m=sc.touchdown.ground_down_m,
-    )
+    ground = Ground(plant_af, sc.touchdown.ground_down_m)
+    env = sc.wind.environment(ground.ground_down_m)
     if st.reaction_delay_s > 0.0 and coasting:
         state0.motor_speed_rad_s[sc.failed_motor - 1] = model.hover_motor_speed_quad_rad_s
     plant = Plant(plant_af, state0, gyroscopics=sc.gyroscopics, env=env, dt_s=sc.physics_dt_s)
-    if st.reaction_delay_s > 0.0 and coasting:
-        plant.health[sc.failed_motor - 1, H_LIMIT] = 0.0  # undriven: it coasts down with the spin-down lag
+    if st.reaction_delay_s > 0.0 and coasting:  # it coasts down with the spin-down lag
+        apply_health(plant, [UNDRIVEN if i == sc.failed_motor - 1 else None for i in range(4)])
     gust_rng, link_rng = (np.random.default_rng(s) for s in np.random.SeedSequence([sc.seed, 1]).spawn(2))
-    gust_phi = math.exp(-dt_c / wind.gust_time_constant_s)
-    gust_drive = wind.gust_sd_m_s * math.sqrt(1.0 - gust_phi**2)
-    gust = np.zeros(3)
+    wind = Wind.from_config(sc.wind, gust_rng)  # gusts held over each control period
     jitter_sub = int(round(ac.command_jitter_s / sc.physics_dt_s))
     last_effect = 0
     sensor = Sensor(sc)
@@ -227,28 +170,20 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     cmd_delay_sub = int(round(ac.command_delay_s / sc.physics_dt_s))
     in_flight: deque[tuple[int, tuple]] = deque()  # (physics step it takes effect, command)
     applied = tuple(motors0)
-    gear_xy_m = tuple((m.pos_frd_m[0], m.pos_frd_m[1]) for m in plant_af.motors)
-    gear_h_m = plant_af.landing_gear_height_m
-    ground_down_m = sc.touchdown.ground_down_m
-    wind_ned = np.asarray(wind.wind_ned_m_s, dtype=float)
     loss = ac.loss_fraction
 
     for k in range(n_steps):
         t = k * dt_c
         xs = x.tolist()  # the state as Python floats, once per control period
         if touchdown is None:
-            if _lowest_down_m(xs, gear_xy_m, gear_h_m) >= ground_down_m:  # sitl.model.touchdown.gear_contact
-                vz = xs[X_VEL + 2]
-                tilt = tilt_deg(xs[X_QUAT : X_QUAT + 4])
-                touchdown = Touchdown(t, vz, tilt, tuple(xs[X_POS : X_POS + 3]), classify_touchdown(vz, tilt))
+            if ground.contact(xs):
+                touchdown = Touchdown.at(t, xs, xs)
                 outcome = touchdown.outcome
                 settle_until = t + sc.touchdown.thrust_ramp_s + sc.touchdown.settle_s
         if t >= settle_until:
             break
 
-        if wind.gust_sd_m_s > 0.0:
-            gust = gust_phi * gust + gust_drive * gust_rng.standard_normal(3)
-            plant.env[E_WIND : E_WIND + 3] = wind_ned + gust
+        wind.blow(plant.env, dt_c)
         if loss > 0.0:  # downlink, then uplink: two draws per period
             lost = link_rng.random() < loss
             lost_up = link_rng.random() < loss

@@ -19,7 +19,10 @@ from failsafe.model.airframe import Airframe, load_airframe
 from failsafe.model.resources import data_file, resolve
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
 from sitl.harness.relay import Impairment
+from sitl.model.mismatch import Mismatch
 from sitl.model.physics import GYROSCOPICS
+from sitl.model.sensors import StateNoise
+from sitl.model.wind import WindConfig
 
 NO_IMPAIRMENT = Impairment()
 
@@ -60,16 +63,6 @@ class SegmentSpec:
 
 
 @dataclass(frozen=True)
-class NoiseSpec:
-    """White measurement noise, given as variances per channel (the paper's case B)."""
-
-    pos_variance_m2: float = spec(ge=0.0, le=100.0, unit="m^2", default=0.0)
-    vel_variance_m2_s2: float = spec(ge=0.0, le=100.0, unit="m^2/s^2", default=0.0)
-    att_variance_rad2: float = spec(ge=0.0, le=1.0, unit="rad^2", default=0.0)
-    omega_variance_rad2_s2: float = spec(ge=0.0, le=10.0, unit="rad^2/s^2", default=0.0)
-
-
-@dataclass(frozen=True)
 class TouchdownSpec:
     """After the plan: descend onto the ground at the landing site, then cut the motors."""
 
@@ -78,17 +71,6 @@ class TouchdownSpec:
     overshoot_m: float = spec(ge=0.0, le=1.0, unit="m", default=0.1)
     thrust_ramp_s: float = spec(ge=0.0, le=5.0, unit="s", default=0.5)
     settle_s: float = spec(ge=0.0, le=30.0, unit="s", default=1.0)
-
-
-@dataclass(frozen=True)
-class MismatchSpec:
-    """Plant parameters relative to the controller's model (model-mismatch studies)."""
-
-    mass_scale: float = spec(gt=0.1, le=10.0, default=1.0)
-    inertia_scale: tuple[float, ...] = spec(length=3, gt=0.1, le=10.0, default=(1.0, 1.0, 1.0))
-    # the plant's motor lag, when it differs from the model's (down defaults to up)
-    motor_time_constant_up_s: float | None = spec(ge=0.0, le=1.0, unit="s", default=None)
-    motor_time_constant_down_s: float | None = spec(ge=0.0, le=1.0, unit="s", default=None)
 
 
 @dataclass(frozen=True)
@@ -117,17 +99,6 @@ class ActuationSpec:
     @property
     def loop_delay_s(self) -> float:
         return self.measurement_delay_s + self.command_delay_s if self.design_delay_s is None else self.design_delay_s
-
-
-@dataclass(frozen=True)
-class WindSpec:
-    """Wind against the translational drag, with first-order Gauss-Markov gusts per axis
-    (as sitl/vehicle/core.py; gusts seeded from the scenario's seed).  Calm by default."""
-
-    wind_ned_m_s: tuple[float, ...] = spec(length=3, ge=-50.0, le=50.0, unit="m/s", default=(0.0, 0.0, 0.0))
-    linear_drag_n_s_m: float = spec(ge=0.0, le=10.0, unit="N s/m", default=0.0)
-    gust_sd_m_s: float = spec(ge=0.0, le=20.0, unit="m/s", default=0.0)
-    gust_time_constant_s: float = spec(gt=0.0, le=100.0, unit="s", default=2.0)
 
 
 @dataclass(frozen=True)
@@ -193,10 +164,10 @@ class Scenario:
     # "file": the [[plan]] segments; "daemon": what the daemon plans from the start state
     # (failsafe/data/failsafe.toml [planning], with the ground at touchdown.ground_down_m)
     plan_source: str = spec(choices=("file", "daemon"), default="file")
-    noise: NoiseSpec = spec(default=NoiseSpec())
-    mismatch: MismatchSpec = spec(default=MismatchSpec())
+    noise: StateNoise = spec(default=StateNoise())
+    mismatch: Mismatch = spec(default=Mismatch())
     actuation: ActuationSpec = spec(default=ActuationSpec())
-    wind: WindSpec = spec(default=WindSpec())
+    wind: WindConfig = spec(default=WindConfig())
     max_acceleration_m_s2: float = spec(gt=0.0, le=50.0, unit="m/s^2", default=3.0)
     loopback: LoopbackSpec | None = spec(default=None)
     # where the file lives; paths above are relative to it

@@ -15,9 +15,12 @@ from pathlib import Path
 from failsafe.model.airframe import Airframe, load_airframe
 from failsafe.model.resources import resolve
 from failsafe.model.specs import ConfigError, from_dict, load_with_base_dir, read_toml, spec
+from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS
 from sitl.model.physics import GYROSCOPICS
+from sitl.model.sensors import NoiseConfig
+from sitl.model.wind import WindConfig
 
-FAILURE_KINDS = ("motor_off", "propeller_loss")
+FAILURE_KINDS = (MOTOR_OFF, PROPELLER_LOSS)  # what MAV_CMD_INJECT_FAILURE does to a motor
 
 
 @dataclass(frozen=True)
@@ -119,26 +122,6 @@ class AutopilotConfig:
 
 
 @dataclass(frozen=True)
-class NoiseConfig:
-    """White noise on every telemetry sample (and on what the SITL's own autopilot sees)."""
-
-    pos_variance_m2: float = spec(ge=0.0, le=100.0, unit="m^2")
-    vel_variance_m2_s2: float = spec(ge=0.0, le=100.0, unit="m^2/s^2")
-    att_variance_rad2: float = spec(ge=0.0, le=1.0, unit="rad^2")
-    omega_variance_rad2_s2: float = spec(ge=0.0, le=10.0, unit="rad^2/s^2")
-    accel_variance_m2_s4: float = spec(ge=0.0, le=100.0, unit="m^2/s^4")
-
-    @property
-    def sd(self) -> tuple[float, float, float, float, float]:
-        """Standard deviations: position m, velocity m/s, attitude rad, rates rad/s, acceleration m/s^2."""
-        return tuple(
-            math.sqrt(v)
-            for v in (self.pos_variance_m2, self.vel_variance_m2_s2, self.att_variance_rad2, self.omega_variance_rad2_s2,
-                      self.accel_variance_m2_s4)
-        )  # fmt: skip
-
-
-@dataclass(frozen=True)
 class EstimatorConfig:
     """Age of the estimate in ATTITUDE_QUATERNION (with its rates) and LOCAL_POSITION_NED:
     each sample at t carries the state at t - latency (interpolated between samples), plus
@@ -149,14 +132,6 @@ class EstimatorConfig:
 
 
 ESC_TELEMETRY = ("dshot", "none")
-
-
-@dataclass(frozen=True)
-class WindConfig:
-    wind_ned_m_s: tuple[float, ...] = spec(length=3, ge=-50.0, le=50.0, unit="m/s")
-    linear_drag_n_s_m: float = spec(ge=0.0, le=10.0, unit="N s/m")
-    gust_sd_m_s: float = spec(ge=0.0, le=20.0, unit="m/s")
-    gust_time_constant_s: float = spec(gt=0.0, le=100.0, unit="s")
 
 
 @dataclass(frozen=True)

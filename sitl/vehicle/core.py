@@ -30,31 +30,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from failsafe.model.rotation import quat_from_euler, quat_from_rotvec, quat_multiply, quat_to_rotmat, tilt_deg
+from failsafe.model.rotation import frd_from_ned, quat_from_euler
 from failsafe.model.units import RAD_S_TO_RPM
 from sitl.model import geodesy
 from sitl.model.config import SitlConfig
-from sitl.model.physics import (
-    E_WIND,
-    H_LIMIT,
-    H_SCALE,
-    X_MOTOR,
-    X_OMEGA,
-    X_POS,
-    X_QUAT,
-    X_VEL,
-    Environment,
-    Plant,
-    State,
+from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, apply_health, motor_speed_commands
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
+from sitl.model.touchdown import (
+    LANDED_MAX_TILT_DEG,
+    LANDED_MAX_VERTICAL_SPEED_M_S,
+    AirborneTracker,
+    Ground,
+    Touchdown,
+    rest_down_m,
 )
-from sitl.model.touchdown import LANDED_MAX_TILT_DEG, LANDED_MAX_VERTICAL_SPEED_M_S, classify_touchdown, lowest_point_down_m
+from sitl.model.wind import Wind
 from sitl.vehicle.autopilot import ACCEPTED, DENIED, UNSUPPORTED, Autopilot, Measurement, Result
 
 # Earth magnetic field in NED (gauss), roughly Zurich's; only for HIGHRES_IMU's magnetometer
 MAG_NED_GAUSS = (0.216, 0.008, 0.424)
 ESC_FAILURE_GENERIC = 64  # ESC_FAILURE_FLAGS (upstream common.xml)
-AIRBORNE_CLEARANCE_M = 0.05
-AIRBORNE_MIN_S = 0.1
 
 # parameter table: name -> (type, min, max, unit, description)
 PARAM_SPECS = {
@@ -79,19 +75,18 @@ class Event:
 
 
 @dataclass(frozen=True)
-class Sample:
-    """One telemetry sample at sim time ``t_us``: the noisy measurement and derived values."""
+class SensorReading(Measurement):
+    """One noisy telemetry reading at sim time ``t_us`` (``t_s`` = t_us * 1e-6): the estimate the
+    autopilot sees (a :class:`Measurement`: position and velocity ``position_latency_s`` old, attitude
+    and rates ``attitude_latency_s`` old, each with the [noise]) and the IMU's undelayed specific force
+    and gyro."""
 
-    t_us: int
-    pos_ned_m: tuple[float, float, float]
-    vel_ned_m_s: tuple[float, float, float]
-    quat_wxyz: tuple[float, float, float, float]
-    omega_frd_rad_s: tuple[float, float, float]
-    specific_force_frd_m_s2: tuple[float, float, float]
+    t_us: int = 0
+    specific_force_frd_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gyro_frd_rad_s: tuple[float, float, float] | None = None  # the IMU's (undelayed); None = omega_frd_rad_s
 
     def measurement(self) -> Measurement:
-        return Measurement(self.t_us * 1e-6, self.pos_ned_m, self.vel_ned_m_s, self.quat_wxyz, self.omega_frd_rad_s)
+        return self
 
 
 @dataclass(frozen=True)
@@ -123,14 +118,8 @@ class Vehicle:
         self.w_max = af.motor_speed_max_rad_s
         self.failure_kind = cfg.failure_kind
         self.params: dict[str, float | int] = {n: getattr(cfg.params, n) for n in PARAM_NAMES}
-        w = cfg.wind
-        self.env = Environment(
-            wind_ned_m_s=tuple(w.wind_ned_m_s), linear_drag_n_s_m=w.linear_drag_n_s_m, ground=True, ground_down_m=vc.ground_down_m
-        )
-        # resting height: gear on the ground, sunk by the static penetration of the four contacts
-        rest_down_m = (
-            vc.ground_down_m - af.landing_gear_height_m + af.mass_kg * af.gravity_m_s2 / (4 * self.env.contact_stiffness_n_m)
-        )
+        self.env = cfg.wind.environment(vc.ground_down_m)
+        rest_z = rest_down_m(af, vc.ground_down_m, self.env.contact_stiffness_n_m)
         st = cfg.start
         yaw = math.radians(st.euler_deg[2])
         self.failed: list[str | None] = [None] * 4
@@ -138,11 +127,11 @@ class Vehicle:
             self.failed[m - 1] = self.failure_kind
         if st.kind == "ground":
             q0 = quat_from_euler(0.0, 0.0, yaw)
-            state0 = State.at_rest(pos_ned_m=(st.pos_ned_m[0], st.pos_ned_m[1], rest_down_m), quat_wxyz=q0)
+            state0 = State.at_rest(pos_ned_m=(st.pos_ned_m[0], st.pos_ned_m[1], rest_z), quat_wxyz=q0)
         else:
             q0 = quat_from_euler(*(math.radians(a) for a in st.euler_deg))
             wq = af.hover_motor_speed_quad_rad_s
-            motors = [0.0 if f == "motor_off" else wq for f in self.failed]
+            motors = [0.0 if f == MOTOR_OFF else wq for f in self.failed]
             state0 = State(
                 np.array(st.pos_ned_m, float),
                 np.array(st.vel_ned_m_s, float),
@@ -150,24 +139,19 @@ class Vehicle:
                 np.array(st.omega_frd_rad_s, float),
                 np.array(motors, float),
             )
-        self.home_ned_m = (float(st.pos_ned_m[0]), float(st.pos_ned_m[1]), rest_down_m)
+        self.home_ned_m = (float(st.pos_ned_m[0]), float(st.pos_ned_m[1]), rest_z)
         self.plant = Plant(af, state0, gyroscopics=vc.gyroscopics, env=self.env, dt_s=vc.physics_dt_s)
-        self.wind_ned = np.array(w.wind_ned_m_s, float)
-        self.gust_ned = np.zeros(3)
-        self.gust_phi = math.exp(-vc.control_period_s / w.gust_time_constant_s)
-        self.gust_drive = w.gust_sd_m_s * math.sqrt(1.0 - self.gust_phi**2)
         # a fourth child for the IMU samples between ticks: spawn(4)[:3] == spawn(3), so the
         # other streams (and the tick's HIGHRES_IMU) draw exactly what they drew before
         noise_seq, gust_seq, esc_seq, imu_seq = np.random.SeedSequence(self.seed).spawn(4)
-        self.noise_rng = np.random.default_rng(noise_seq)
-        self.imu_rng = np.random.default_rng(imu_seq)
-        self.gust_rng = np.random.default_rng(gust_seq)
+        self.wind = Wind.from_config(cfg.wind, np.random.default_rng(gust_seq))  # gusts held over each control period
+        self.noise = WhiteNoise(cfg.noise.layout(), np.random.default_rng(noise_seq))  # the tick's reading
+        _, _, _, sw, sf = cfg.noise.sd
+        self.imu_noise = WhiteNoise(NoiseLayout([("gyro", 3, sw), ("accel", 3, sf)]), np.random.default_rng(imu_seq))
         self.esc_rng = np.random.default_rng(esc_seq)
-        n = cfg.noise
-        self.noise_sd = n.sd
         self.autopilot = Autopilot(af, cfg.autopilot, vc.control_period_s)
-        self.airborne = st.kind == "in_air"
-        self.clear_time_s = 0.0
+        self.ground = Ground(af, vc.ground_down_m)
+        self.tracker = AirborneTracker(self.ground, airborne=st.kind == "in_air")
         if self.airborne:
             self.autopilot.armed = True
             self.autopilot.mode = "hold"
@@ -184,7 +168,7 @@ class Vehicle:
         self._out_now: tuple[tuple[float, ...], bool] = ((0.0,) * 4, False)
         if self.airborne:
             wq = af.hover_motor_speed_quad_rad_s / self.w_max
-            self._out_now = (tuple(0.0 if f == "motor_off" else wq for f in self.failed), False)
+            self._out_now = (tuple(0.0 if f == MOTOR_OFF else wq for f in self.failed), False)
         # estimator latency: the true state at each sample, kept as long as the latency needs
         est = cfg.estimator
         self.att_latency_us = int(round(est.attitude_latency_s * 1e6))
@@ -221,14 +205,15 @@ class Vehicle:
         self.esc_error_count = [0] * 4
         self.esc_changed = True
         self._apply_health()
-        self._accel_ned = np.zeros(3)
+        self._accel_ned = np.zeros(3)  # mean NED acceleration over the last control period, m/s^2
+        self._period_accel = MeanAcceleration(self.plant.x[X_VEL : X_VEL + 3])
         # HIGHRES_IMU above the control rate: the IMU instants between ticks (multiples of
         # imu_period_us; config.py refuses a period that is not a whole number of physics
         # steps), measured as the physics passes them, for the server to send at the tick
         imu_us = 0 if cfg.telemetry.highres_imu_hz <= 0 else int(round(1e6 / cfg.telemetry.highres_imu_hz))
         self.imu_period_us = imu_us if 0 < imu_us < self.period_us else 0
         self.imu_samples: list[ImuSample] = []  # those of the last period, in time order
-        self._imu_vel_ned = self.plant.x[X_VEL : X_VEL + 3].copy()  # velocity at the last IMU instant
+        self._imu_accel = MeanAcceleration(self.plant.x[X_VEL : X_VEL + 3])  # from the last IMU instant
         for m in st.failed_motors:
             self.failure_log.append({"t_s": 0.0, "motor": m, "kind": self.failure_kind})
             self._event("info", f"Motor {m}: {self.failure_kind} at the start", statustext=False)
@@ -264,6 +249,10 @@ class Vehicle:
     @property
     def failed_motors(self) -> tuple[int, ...]:
         return tuple(i + 1 for i, f in enumerate(self.failed) if f is not None)
+
+    @property
+    def airborne(self) -> bool:
+        return self.tracker.airborne
 
     @property
     def on_ground(self) -> bool:
@@ -359,17 +348,13 @@ class Vehicle:
         # the command reaches the motors output_latency_s later (one period by default: PX4's
         # output driver runs after the controller that computed it)
         self._out_queue.append((self.t_us + self.output_latency_us, tuple(cmd), from_override))
-        # wind gusts: first-order Gauss-Markov per axis, held over the period
-        n = self.gust_rng.standard_normal(3)
-        self.gust_ned = self.gust_phi * self.gust_ned + self.gust_drive * n
-        self.plant.env[E_WIND : E_WIND + 3] = self.wind_ned + self.gust_ned
+        self.wind.blow(self.plant.env, self.cfg.vehicle.control_period_s)
 
         x = self.plant.x
-        v0 = x[X_VEL : X_VEL + 3].copy()
-        ground = self.cfg.vehicle.ground_down_m
+        self._period_accel.start(x[X_VEL : X_VEL + 3])
         near_ground = False
         if self.airborne:
-            clearance = ground - lowest_point_down_m(x, self.af)
+            clearance = self.ground.clearance_m(x)
             near_ground = clearance < max(0.0, float(x[X_VEL + 2])) * self.period_s * 2.0 + 0.05
         imu_us = self.imu_period_us
         self.imu_samples = []
@@ -393,7 +378,7 @@ class Vehicle:
                 n_steps = 1
                 before = x.copy()
                 self.plant.advance(w_cmd, 1)
-                if self.airborne and lowest_point_down_m(x, self.af) >= ground:
+                if self.tracker.touched_down(x):
                     # classify with the state just before contact: within the contact step the
                     # ground force already brakes the vehicle
                     self._touchdown(self.plant.steps, before)
@@ -407,14 +392,9 @@ class Vehicle:
         self.t_us += self.period_us
         # what the outputs command at the end of the period (ACTUATOR_OUTPUT_STATUS)
         self.cmd_frac = self._output_at(self.t_us - self.physics_dt_us)[0]
-        self._accel_ned = (x[X_VEL : X_VEL + 3] - v0) / self.period_s
+        self._accel_ned = self._period_accel.end(x[X_VEL : X_VEL + 3], self.period_s)
         if not self.airborne:
-            if ground - lowest_point_down_m(x, self.af) > AIRBORNE_CLEARANCE_M:
-                self.clear_time_s += self.period_s
-                if self.clear_time_s >= AIRBORNE_MIN_S:
-                    self.airborne = True
-            else:
-                self.clear_time_s = 0.0
+            self.tracker.lift_off(x, self.period_s)
         self.max_altitude_m = max(self.max_altitude_m, self.home_ned_m[2] - float(x[X_POS + 2]))
         self.digest.update(x.tobytes())
         self._remember_state()
@@ -445,8 +425,7 @@ class Vehicle:
         return self._out_now
 
     def _motor_speeds(self, frac) -> list[float]:
-        ratio = self.cfg.esc.unloaded_speed_ratio
-        return [c * self.w_max * (ratio if f == "propeller_loss" else 1.0) for c, f in zip(frac, self.failed)]
+        return motor_speed_commands(frac, self.failed, self.w_max, self.cfg.esc.unloaded_speed_ratio)
 
     def _record_truth(self) -> None:
         if self.truth is not None:
@@ -462,23 +441,12 @@ class Vehicle:
             return np.empty((0, 18))
         return np.vstack(self.truth)
 
-    def _touchdown(self, physics_step: int, x: np.ndarray) -> None:
-        vz = float(x[X_VEL + 2])
-        tilt = tilt_deg(x[X_QUAT : X_QUAT + 4])
-        outcome = classify_touchdown(vz, tilt)
+    def _touchdown(self, physics_step: int, x_before: np.ndarray) -> None:
         t_s = physics_step * self.physics_dt_us * 1e-6
-        td = {
-            "t_s": t_s,
-            "outcome": outcome,
-            "vertical_speed_m_s": vz,
-            "tilt_deg": tilt,
-            "pos_ned_m": [float(v) for v in self.plant.x[X_POS : X_POS + 3]],
-            "mode": self.autopilot.mode,
-        }
-        self.touchdowns.append(td)
+        td = Touchdown.at(t_s, x_before, self.plant.x)
+        outcome, vz, tilt = td.outcome, td.vertical_speed_m_s, td.tilt_deg
+        self.touchdowns.append({**td.as_dict(), "mode": self.autopilot.mode})
         self.landed_at_t_s = t_s if self.autopilot.armed else None
-        self.airborne = False
-        self.clear_time_s = 0.0
         limits = f"limits {LANDED_MAX_VERTICAL_SPEED_M_S:.1f} m/s, {LANDED_MAX_TILT_DEG:.0f} deg"
         text = f"Touchdown: {outcome} at {vz:.2f} m/s, tilt {tilt:.1f} deg ({limits})"
         self._event("info" if outcome == "landed" else "critical", text)
@@ -511,76 +479,41 @@ class Vehicle:
         x[X_QUAT : X_QUAT + 4] = q / np.linalg.norm(q)
         return x
 
-    def _measure(self) -> Sample:
+    def _measure(self) -> SensorReading:
         x = self.plant.x
         xa = self._state_at(self.t_us - self.att_latency_us) if self.att_latency_us else x
         xp = self._state_at(self.t_us - self.pos_latency_us) if self.pos_latency_us else x
-        sp, sv, sa, sw, sf = self.noise_sd
-        r = self.noise_rng.standard_normal(15)
-        pos = (float(xp[0] + sp * r[0]), float(xp[1] + sp * r[1]), float(xp[2] + sp * r[2]))
-        vel = (float(xp[3] + sv * r[3]), float(xp[4] + sv * r[4]), float(xp[5] + sv * r[5]))
-        q = (float(xa[X_QUAT]), float(xa[X_QUAT + 1]), float(xa[X_QUAT + 2]), float(xa[X_QUAT + 3]))
-        if sa > 0.0:
-            q = quat_multiply(q, quat_from_rotvec((sa * r[6], sa * r[7], sa * r[8])))
-        om = (float(xa[X_OMEGA] + sw * r[9]), float(xa[X_OMEGA + 1] + sw * r[10]), float(xa[X_OMEGA + 2] + sw * r[11]))
-        gyro = om
-        if xa is not x:
-            gyro = (float(x[X_OMEGA] + sw * r[9]), float(x[X_OMEGA + 1] + sw * r[10]), float(x[X_OMEGA + 2] + sw * r[11]))
-        # specific force in body axes: R^T (a - g e3)
-        rt = quat_to_rotmat(x[X_QUAT : X_QUAT + 4])
-        a = self._accel_ned
-        fx, fy, fz = float(a[0]), float(a[1]), float(a[2]) - self.af.gravity_m_s2
-        sf_b = (
-            rt[0] * fx + rt[3] * fy + rt[6] * fz + sf * r[12],
-            rt[1] * fx + rt[4] * fy + rt[7] * fz + sf * r[13],
-            rt[2] * fx + rt[5] * fy + rt[8] * fz + sf * r[14],
-        )
-        return Sample(self.t_us, pos, vel, q, om, sf_b, gyro)
+        n = self.noise.draw()
+        pos = n.add("pos", xp[X_POS : X_POS + 3])
+        vel = n.add("vel", xp[X_VEL : X_VEL + 3])
+        q = n.turn("att", xa[X_QUAT : X_QUAT + 4])
+        om = n.add("omega", xa[X_OMEGA : X_OMEGA + 3])
+        gyro = om if xa is x else n.add("omega", x[X_OMEGA : X_OMEGA + 3])  # the IMU's: the same noise, undelayed
+        sf_b = n.add("accel", specific_force_frd(x[X_QUAT : X_QUAT + 4], self._accel_ned, self.af.gravity_m_s2))
+        return SensorReading(self.t_us * 1e-6, pos, vel, q, om, self.t_us, sf_b, gyro)
 
     def _imu_instant(self, t_us: int, last: bool) -> None:
         """The physics is at IMU instant ``t_us``: measure it (unless it is the tick's own
         instant, whose HIGHRES_IMU is the sample-closing one, measured as always)."""
         x = self.plant.x
-        vel = x[X_VEL : X_VEL + 3].copy()
-        a = (vel - self._imu_vel_ned) / (self.imu_period_us * 1e-6)
-        self._imu_vel_ned = vel
+        a = self._imu_accel.end(x[X_VEL : X_VEL + 3], self.imu_period_us * 1e-6)
+        self._imu_accel.start(x[X_VEL : X_VEL + 3])
         if last:
             return
-        _, _, _, sw, sf = self.noise_sd
-        r = self.imu_rng.standard_normal(6)
+        n = self.imu_noise.draw()
         q = x[X_QUAT : X_QUAT + 4]
-        rt = quat_to_rotmat(q)
-        fx, fy, fz = float(a[0]), float(a[1]), float(a[2]) - self.af.gravity_m_s2
-        sf_b = (
-            rt[0] * fx + rt[3] * fy + rt[6] * fz + sf * r[3],
-            rt[1] * fx + rt[4] * fy + rt[7] * fz + sf * r[4],
-            rt[2] * fx + rt[5] * fy + rt[8] * fz + sf * r[5],
-        )
-        gyro = (float(x[X_OMEGA] + sw * r[0]), float(x[X_OMEGA + 1] + sw * r[1]), float(x[X_OMEGA + 2] + sw * r[2]))
+        sf_b = n.add("accel", specific_force_frd(q, a, self.af.gravity_m_s2))
+        gyro = n.add("gyro", x[X_OMEGA : X_OMEGA + 3])
         quat = (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
         self.imu_samples.append(ImuSample(t_us, gyro, sf_b, quat, float(x[X_POS + 2])))
 
     def magnetic_field_frd_gauss(self, quat_wxyz=None) -> tuple[float, float, float]:
-        r = quat_to_rotmat(self.sample.quat_wxyz if quat_wxyz is None else quat_wxyz)
-        mx, my, mz = MAG_NED_GAUSS
-        return (r[0] * mx + r[3] * my + r[6] * mz, r[1] * mx + r[4] * my + r[7] * mz, r[2] * mx + r[5] * my + r[8] * mz)
+        return frd_from_ned(self.sample.quat_wxyz if quat_wxyz is None else quat_wxyz, MAG_NED_GAUSS)
 
     # ---- motors, ESCs and failures ----------------------------------------------------------
 
     def _apply_health(self) -> None:
-        h = self.plant.health
-        ratio = self.cfg.esc.unloaded_speed_ratio
-        for i, f in enumerate(self.failed):
-            if f is None:
-                h[i, H_SCALE], h[i, H_LIMIT] = 1.0, self.w_max
-            elif f == "motor_off":
-                h[i, H_SCALE], h[i, H_LIMIT] = 0.0, 0.0
-            else:  # propeller_loss: the bare motor may spin past w_max
-                h[i, H_SCALE], h[i, H_LIMIT] = 0.0, self.w_max * ratio
-        if self.af.motor_lag_free:
-            x = self.plant.x
-            for i in range(4):
-                x[X_MOTOR + i] = min(x[X_MOTOR + i], h[i, H_LIMIT])
+        apply_health(self.plant, self.failed, self.cfg.esc.unloaded_speed_ratio)
 
     def _update_esc(self) -> None:
         """The ESCs' true state now, then what their telemetry reports (telemetry_latency_s old)."""
@@ -591,14 +524,14 @@ class Vehicle:
         flags = [0] * 4
         for i, f in enumerate(self.failed):
             w = float(x[X_MOTOR + i])
-            if f == "motor_off":
+            if f == MOTOR_OFF:
                 self._esc_rpm_true[i] = 0.0
                 self._esc_current_true[i] = 0.0
                 flags[i] = ESC_FAILURE_GENERIC
                 continue
             self._esc_rpm_true[i] = w * RAD_S_TO_RPM
             online |= 1 << i
-            scale = 0.0 if f == "propeller_loss" else 1.0
+            scale = 0.0 if f == PROPELLER_LOSS else 1.0
             shaft_w = scale * kq * w**3
             self._esc_current_true[i] = e.idle_current_a + shaft_w / (e.battery_voltage_v * e.efficiency)
         for i in range(4):
@@ -650,7 +583,7 @@ class Vehicle:
         return tuple(i + 1 for i in range(4) if self.esc_failure_flags[i] or not self.esc_online >> i & 1)
 
     def _failure_text(self, motor: int) -> str:
-        if self.failure_kind == "motor_off":
+        if self.failure_kind == MOTOR_OFF:
             return f"Motor {motor}: off (injected)"
         return f"Motor {motor}: propeller lost (injected; the ESC flags nothing)"
 

@@ -1,0 +1,354 @@
+"""The external-physics core that both firmware backends drive: our model-(1) vehicle behind a
+real autopilot's simulator interface (ArduPilot SITL's JSON backend, :mod:`sitl.backends.ardupilot_json`;
+PX4 SITL's HIL simulator, :mod:`sitl.backends.px4_hil`).
+
+:class:`ExternalPhysics` is the vehicle: the :class:`sitl.model.physics.Plant` (the SITL config's
+gyroscopics, ground contact, the airframe's motor lag) at rest on the ground at the origin, the wind
+and gusts of ``sitl/data/sitl.toml`` (:mod:`sitl.model.wind`), motor failures on the backend side
+(:mod:`sitl.model.failures`: a failed motor is ``motor_off``), lift-off and touchdown
+(:mod:`sitl.model.touchdown`), and the mean acceleration of each frame for the accelerometer
+(:mod:`sitl.model.sensors`).  Sim time is kept in integer nanoseconds; one :meth:`ExternalPhysics.step`
+is one physics frame.  Each backend composes one and keeps only its protocol: how its outputs
+become rotor speed commands, and which sensor messages it makes of the state.
+
+Below the core: the configuration and the command-line pieces both backends share (their config
+files, output-to-motor matching, ``--fail-at``, the control port).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from failsafe.model.airframe import Airframe, load_airframe
+from failsafe.model.resources import resolve
+from failsafe.model.specs import ConfigError, spec
+from sitl.model.config import SitlConfig, load_sitl_config
+from sitl.model.failures import MOTOR_OFF, apply_health
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.sensors import MeanAcceleration
+from sitl.model.touchdown import AirborneTracker, Ground, Touchdown, rest_down_m
+from sitl.model.wind import Wind
+
+# children of SeedSequence(seed): the ArduPilot backend's sensor noise, the gusts, the PX4 backend's sensor noise
+NOISE_STREAM_ARDUPILOT, GUST_STREAM, NOISE_STREAM_PX4 = 0, 1, 2
+WIND_LIMIT_M_S = 30.0  # m/s, largest wind component set_wind accepts
+GUST_SD_LIMIT_M_S = 10.0  # m/s, largest gust standard deviation set_wind accepts
+
+
+# ---- the core ------------------------------------------------------------------------------
+
+
+class ExternalPhysics:
+    """The vehicle behind a firmware's simulator interface: :meth:`step` per physics frame.
+
+    ``noise_stream`` is the child of ``SeedSequence(seed)`` the backend's sensor noise draws from
+    (``noise_rng``); the gusts draw from child ``GUST_STREAM``.
+    """
+
+    def __init__(self, sitl: SitlConfig, airframe: Airframe, *, seed: int | None, noise_stream: int):
+        self.sitl = sitl
+        self.af = airframe
+        self.seed = sitl.seed if seed is None else seed
+        self.noise_stream = noise_stream
+        self.w_max = airframe.motor_speed_max_rad_s
+        self.ground_down_m = sitl.vehicle.ground_down_m
+        self.env = sitl.wind.environment(self.ground_down_m)
+        self.ground = Ground(airframe, self.ground_down_m)
+        self.failed = [False] * 4
+        self.counters: dict[str, int] = {"frames": 0}
+        self.touchdowns: list[dict] = []
+        self.events: list[str] = []
+        self.reset()
+        # compile (or load from numba's cache) the physics kernels now, not on the firmware's first frame
+        Plant(airframe, State.at_rest(), gyroscopics=sitl.vehicle.gyroscopics, env=self.env).advance(np.zeros(4), 1)
+
+    def reset(self) -> None:
+        """The vehicle at rest on the ground at the origin, heading north, sim time 0, the noise and gusts from their seeds."""
+        af, sitl = self.af, self.sitl
+        state = State.at_rest(pos_ned_m=(0.0, 0.0, rest_down_m(af, self.ground_down_m, self.env.contact_stiffness_n_m)))
+        self.plant = Plant(af, state, gyroscopics=sitl.vehicle.gyroscopics, env=self.env)
+        self._apply_health()
+        streams = np.random.SeedSequence(self.seed).spawn(max(GUST_STREAM, self.noise_stream) + 1)
+        self.noise_rng = np.random.default_rng(streams[self.noise_stream])
+        self.wind = Wind.from_config(sitl.wind, np.random.default_rng(streams[GUST_STREAM]))
+        self.t_ns = 0
+        self.accel_ned = np.zeros(3)  # mean NED acceleration over the last frame, m/s^2
+        self._frame_accel = MeanAcceleration(self.plant.x[X_VEL : X_VEL + 3])
+        self.tracker = AirborneTracker(self.ground, airborne=False)
+        self.max_altitude_m = 0.0
+
+    @property
+    def t_s(self) -> float:
+        return self.t_ns * 1e-9
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.plant.x
+
+    @property
+    def airborne(self) -> bool:
+        return self.tracker.airborne
+
+    def set_failed(self, motor: int, failed: bool) -> None:
+        if not (isinstance(motor, int) and 1 <= motor <= 4):
+            raise ValueError(f"motor = {motor!r} out of range (allowed: 1..4)")
+        if self.failed[motor - 1] != failed:
+            self.failed[motor - 1] = failed
+            self.events.append(f"t={self.t_s:.3f}s motor {motor} {'OFF (backend)' if failed else 'restored'}")
+        self._apply_health()
+
+    def _apply_health(self) -> None:
+        apply_health(self.plant, [MOTOR_OFF if f else None for f in self.failed])
+
+    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float) -> None:
+        """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on."""
+        if len(wind_ned_m_s) != 3 or not all(
+            isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= WIND_LIMIT_M_S for v in wind_ned_m_s
+        ):
+            raise ValueError(
+                f"wind_ned_m_s = {wind_ned_m_s!r} (allowed: 3 numbers, each -{WIND_LIMIT_M_S:g}..{WIND_LIMIT_M_S:g} m/s)"
+            )
+        if not (isinstance(gust_sd_m_s, (int, float)) and 0.0 <= gust_sd_m_s <= GUST_SD_LIMIT_M_S):
+            raise ValueError(f"gust_sd_m_s = {gust_sd_m_s!r} (allowed: 0..{GUST_SD_LIMIT_M_S:g} m/s)")
+        mean = tuple(float(v) for v in wind_ned_m_s)
+        self.wind.mean_ned_m_s = np.array(mean)
+        self.wind.gust_sd_m_s = float(gust_sd_m_s)
+        # a reset (ArduPilot restarting) keeps it
+        self.sitl = replace(self.sitl, wind=replace(self.sitl.wind, wind_ned_m_s=mean, gust_sd_m_s=float(gust_sd_m_s)))
+        self.events.append(f"t={self.t_s:.3f}s wind {list(mean)} m/s, gusts {gust_sd_m_s} m/s")
+
+    def step(self, rate_hz: int, motor_cmd_rad_s) -> None:
+        """One physics frame of 1/rate_hz (whole nanoseconds) with the rotor speed commands held (rad/s, airframe order)."""
+        dt_ns = int(round(1e9 / rate_hz))
+        dt = dt_ns * 1e-9
+        plant, x = self.plant, self.plant.x
+        self.wind.blow(plant.env, dt)  # per frame
+        plant.dt_s = dt
+        self._frame_accel.start(x[X_VEL : X_VEL + 3])
+        before = x.copy() if self.tracker.airborne else None
+        plant.advance(motor_cmd_rad_s, 1)
+        self.t_ns += dt_ns
+        self.accel_ned = self._frame_accel.end(x[X_VEL : X_VEL + 3], dt)
+        if not self.tracker.airborne:
+            self.tracker.lift_off(x, dt)
+        elif self.tracker.touched_down(x):
+            td = Touchdown.at(self.t_s, before, x)
+            self.touchdowns.append(td.as_dict())
+            self.events.append(
+                f"t={self.t_s:.3f}s touchdown: {td.outcome} at {td.vertical_speed_m_s:.2f} m/s, tilt {td.tilt_deg:.1f} deg"
+            )
+        self.max_altitude_m = max(self.max_altitude_m, -float(x[X_POS + 2]))
+
+    def status(self, head: dict, outputs: dict) -> dict:
+        """The state, failures, touchdowns and counters, with the backend's ``head`` (after the sim
+        time) and ``outputs`` (after the motor speeds)."""
+        x = self.plant.x
+        return {
+            "sim_time_s": self.t_s,
+            **head,
+            "pos_ned_m": [float(v) for v in x[X_POS : X_POS + 3]],
+            "vel_ned_m_s": [float(v) for v in x[X_VEL : X_VEL + 3]],
+            "quat_wxyz": [float(v) for v in x[X_QUAT : X_QUAT + 4]],
+            "omega_frd_rad_s": [float(v) for v in x[X_OMEGA : X_OMEGA + 3]],
+            "motor_speed_rad_s": [float(v) for v in x[X_MOTOR : X_MOTOR + 4]],
+            **outputs,
+            "failed_motors": self.failed_motors,
+            "airborne": self.airborne,
+            "max_altitude_m": self.max_altitude_m,
+            "touchdowns": list(self.touchdowns),
+            "counters": dict(self.counters),
+        }
+
+    @property
+    def failed_motors(self) -> list[int]:
+        return [i + 1 for i, f in enumerate(self.failed) if f]
+
+
+class ExternalBackend:
+    """A backend's protocol core: it drives one :class:`ExternalPhysics`, ``self.physics``, and reads
+    the vehicle's state, failures and log through to it, as the I/O and the control port see them."""
+
+    physics: ExternalPhysics
+
+    seed = property(lambda self: self.physics.seed)
+    t_s = property(lambda self: self.physics.t_s)
+    x = property(lambda self: self.physics.x)
+    airborne = property(lambda self: self.physics.airborne)
+    failed = property(lambda self: self.physics.failed)
+    touchdowns = property(lambda self: self.physics.touchdowns)
+    counters = property(lambda self: self.physics.counters)
+    events = property(lambda self: self.physics.events)
+
+    def set_failed(self, motor: int, failed: bool) -> None:
+        self.physics.set_failed(motor, failed)
+
+    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float) -> None:
+        """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on."""
+        self.physics.set_wind(wind_ned_m_s, gust_sd_m_s)
+
+
+# ---- configuration -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BackendLinkConfig:
+    """``[link]``: where the backend listens (loopback only, normally) and its port for instance 0."""
+
+    bind_host: str = spec()
+    base_port: int = spec(ge=1, le=65535)
+
+
+@dataclass(frozen=True)
+class ServoMotor:
+    """One motor output of the firmware: its channel (1-based), and the motor it must drive, by angle and spin."""
+
+    servo: int = spec(ge=1, le=32)
+    angle_deg: float = spec(ge=-360.0, le=360.0, unit="deg")
+    spin: str = spec(choices=("cw", "ccw"))
+
+
+class BackendFiles:
+    """What a backend config file names: the SITL config and the airframe (paths relative to the file)."""
+
+    sitl: str
+    airframe: str
+    base_dir: str
+
+    def load_sitl(self) -> SitlConfig:
+        return load_sitl_config(resolve(self.sitl, self.base_dir))
+
+    def load_airframe(self) -> Airframe:
+        return load_airframe(resolve(self.airframe, self.base_dir))
+
+
+def output_map(outputs: Sequence[ServoMotor], airframe: Airframe, source: str = "backend config") -> tuple[int, ...]:
+    """0-based output channel driving each airframe motor (index i = motor i+1), matched by angle and spin."""
+    out = []
+    for m in airframe.motors_by_number:
+        hits = [s for s in outputs if abs((s.angle_deg - m.angle_deg + 180.0) % 360.0 - 180.0) < 1.0 and s.spin == m.spin]
+        if len(hits) != 1:
+            raise ConfigError(
+                source,
+                "motors",
+                [(s.servo, s.angle_deg, s.spin) for s in outputs],
+                f"exactly one servo at airframe {airframe.name!r} motor {m.number}'s angle {m.angle_deg:g} deg, spin {m.spin}",
+                f"matches {len(hits)}",
+            )
+        out.append(hits[0].servo - 1)
+    return tuple(out)
+
+
+# ---- command line and I/O pieces both backends share ----------------------------------------
+
+
+def parse_fail_at(text: str | None) -> tuple[int, float] | None:
+    """``--fail-at MOTOR@SIM_S`` (both physics backends' commands), checked, or None."""
+    if not text:
+        return None
+    motor_text, _, t_text = text.partition("@")
+    try:
+        fail_at = (int(motor_text), float(t_text))
+    except ValueError:
+        raise ConfigError("--fail-at", "fail-at", text, "MOTOR@SIM_S, e.g. 2@60", "is not valid") from None
+    if not (1 <= fail_at[0] <= 4 and math.isfinite(fail_at[1]) and fail_at[1] >= 0.0):
+        raise ConfigError("--fail-at", "fail-at", text, "motor 1..4 and a sim time >= 0 s", "is out of range")
+    return fail_at
+
+
+def host_port(text: str, flag: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(flag, flag.lstrip("-"), text, "HOST:PORT with PORT 0..65535", "is not valid")
+    return host or "127.0.0.1", int(port)
+
+
+def check_seed_and_instance(args, instance_of: str) -> None:
+    """``--seed`` and ``--instance`` in range (``instance_of``: the firmware's own flag, for the message)."""
+    if args.seed is not None and not 0 <= args.seed <= 2**32 - 1:
+        raise ConfigError("--seed", "seed", args.seed, "0..4294967295", "is out of range")
+    if not 0 <= args.instance <= 100:
+        raise ConfigError("--instance", "instance", args.instance, f"0..100 ({instance_of})", "is out of range")
+
+
+def load_for_cli(args, cfg: BackendFiles) -> tuple[SitlConfig, Airframe]:
+    """The SITL config and airframe of a backend command: ``--sitl`` and ``--airframe``, else the config's."""
+    sitl = load_sitl_config(args.sitl) if args.sitl else cfg.load_sitl()
+    af = load_airframe(args.airframe) if args.airframe else cfg.load_airframe()
+    return sitl, af
+
+
+def bind_control(control_bind: tuple[str, int] | None, close_on_error) -> socket.socket | None:
+    """The UDP JSON control port (None: none); a port taken closes ``close_on_error`` and raises OSError."""
+    if control_bind is None:
+        return None
+    ctrl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        ctrl.bind(control_bind)
+    except OSError as exc:
+        close_on_error.close()
+        ctrl.close()
+        raise OSError(f"cannot bind the control port {control_bind[0]}:{control_bind[1]}: {exc}") from None
+    return ctrl
+
+
+def answer_control(ctrl: socket.socket, handle, drain_events, log) -> None:
+    """Read one control request, answer it with ``handle(request dict)``, log the core's events."""
+    data, addr = ctrl.recvfrom(4096)
+    try:
+        req = json.loads(data)
+        rep = handle(req) if isinstance(req, dict) else {"error": "request is not a JSON object"}
+    except (ValueError, TypeError) as exc:
+        rep = {"error": str(exc)}
+    drain_events()
+    try:
+        ctrl.sendto(json.dumps(rep).encode(), addr)
+    except OSError as exc:
+        log(f"control reply to {addr} failed: {exc}")
+
+
+def motor_control(core: ExternalPhysics, req: dict) -> dict:
+    """The control port's ``motor`` request: fail or restore an airframe motor in the physics."""
+    motor, failed = req.get("motor"), req.get("failed")
+    if not isinstance(failed, bool):
+        return {"error": f"failed = {failed!r} (allowed: true or false)"}
+    core.set_failed(motor, failed)
+    return {"ok": True, "failed_motors": core.failed_motors, "sim_time_s": core.t_s}
+
+
+def finish_cli(final: dict, args, log) -> int:
+    """Log the final status of a backend run and write it to ``--report``."""
+    log(f"stopped at sim {final['sim_time_s']:.2f} s, counters {final['counters']}, touchdowns {len(final['touchdowns'])}")
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(final, indent=2) + "\n")
+    return 0
+
+
+def add_common_cli(p, instance_help: str) -> None:
+    """The options both backend commands take (the firmware-specific ones are added by each)."""
+    p.add_argument("--airframe", help="airframe TOML instead of the config's")
+    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts, seed, gyroscopics) instead of the config's")
+    p.add_argument("--instance", type=int, default=0, help=instance_help)
+    p.add_argument("--bind", help="host to listen on (default: the config's, 127.0.0.1)")
+    p.add_argument("--seed", type=int, help="noise/gust seed instead of the SITL config's")
+    p.add_argument(
+        "--fail-motor", type=int, action="append", metavar="N", help="airframe motor N is off in the physics from the start"
+    )
+    p.add_argument("--fail-at", metavar="MOTOR@SIM_S", help="turn airframe motor MOTOR off in the physics at sim time SIM_S")
+    p.add_argument("--duration", type=float, help="stop after this many seconds of sim time")
+    p.add_argument("--report", help="write the final status (JSON) here on exit")
+
+
+def log_to_stderr(prefix: str):
+    def log(text: str) -> None:
+        print(f"{prefix}: {text}", file=sys.stderr, flush=True)
+
+    return log
