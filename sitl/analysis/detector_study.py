@@ -23,12 +23,12 @@ import numpy as np
 from failsafe.core.model_detector import ModelDetector
 from failsafe.core.settings import ModelDetectionSettings
 from failsafe.model.airframe import Airframe
-from failsafe.model.rotation import quat_from_euler
 from sitl.model.config import AutopilotConfig
 from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, UNDRIVEN, apply_health
 from sitl.model.mismatch import Mismatch
-from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
+from sitl.model.start import flying_state
 from sitl.model.wind import Wind, WindConfig
 from sitl.vehicle.autopilot import Measurement, QuadController
 
@@ -85,14 +85,7 @@ class Harness:
         self.ctrl = QuadController(model, gains, self.dt)
         self.idle = gains.idle_speed_fraction
         wq = model.hover_motor_speed_quad_rad_s
-        q0 = quat_from_euler(*(math.radians(a) for a in euler_deg))
-        s0 = State(
-            np.array(pos_ned_m, float),
-            np.array(vel_ned_m_s, float),
-            np.array(q0, float),
-            np.array(omega_frd_rad_s, float),
-            np.full(4, wq),
-        )
+        s0 = flying_state(pos_ned_m, vel_ned_m_s, euler_deg, omega_frd_rad_s, np.full(4, wq))
         wind = WindConfig(tuple(flight.wind_ned_m_s), LINEAR_DRAG_N_S_M, flight.gust_sd_m_s, GUST_TIME_CONSTANT_S)
         self.env = wind.environment(ground_down_m=None)  # in the air: no ground
         self.plant = Plant(self.plant_af, s0, env=self.env, dt_s=PHYSICS_DT_S)

@@ -28,10 +28,8 @@ protocol: PWMs to rotor speeds, and the noisy sensor line (the SITL's telemetry 
 from __future__ import annotations
 
 import select
-import signal
 import socket
 import struct
-import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -42,25 +40,8 @@ import numpy as np
 from failsafe.model.airframe import Airframe
 from failsafe.model.resources import data_file
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
-from sitl.backends.external import (
-    NOISE_STREAM_ARDUPILOT,
-    BackendFiles,
-    BackendLinkConfig,
-    ExternalBackend,
-    ExternalPhysics,
-    ServoMotor,
-    add_common_cli,
-    answer_control,
-    bind_control,
-    check_seed_and_instance,
-    finish_cli,
-    host_port,
-    load_for_cli,
-    log_to_stderr,
-    motor_control,
-    output_map,
-    parse_fail_at,
-)
+from sitl.backends import backend_io, external
+from sitl.backends.external import ExternalBackend, ExternalPhysics, ServoMotor
 from sitl.model.config import SitlConfig
 from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL
 from sitl.model.sensors import WhiteNoise, specific_force_frd
@@ -89,10 +70,7 @@ class PwmConfig:
 
 
 @dataclass(frozen=True)
-class JsonBackendConfig(BackendFiles):
-    sitl: str = spec()
-    airframe: str = spec()
-    link: BackendLinkConfig = spec()
+class JsonBackendConfig(external.BackendConfig):
     pwm: PwmConfig = spec()
     motors: tuple[ServoMotor, ...] = spec(length=4)
     base_dir: str = spec(default=".")
@@ -166,10 +144,10 @@ class JsonPhysics(ExternalBackend):
 
     def __init__(self, cfg: JsonBackendConfig, sitl: SitlConfig, airframe: Airframe, *, seed: int | None = None):
         self.cfg = cfg
-        self.servo_of_motor = output_map(cfg.motors, airframe, "json backend config")
+        self.servo_of_motor = external.output_map(cfg.motors, airframe, "json backend config")
         self.pwm_min = float(cfg.pwm.min_us)
         self.pwm_span = float(cfg.pwm.max_us - cfg.pwm.min_us)
-        self.physics = ExternalPhysics(sitl, airframe, seed=seed, noise_stream=NOISE_STREAM_ARDUPILOT)
+        self.physics = ExternalPhysics(sitl, airframe, seed=seed, noise_stream=external.NOISE_STREAM_ARDUPILOT)
         self.physics.counters.update(repeated=0, skipped=0, resets=0)
         self._reset_protocol()
 
@@ -241,7 +219,7 @@ class JsonPhysics(ExternalBackend):
 
 # ---- UDP I/O -------------------------------------------------------------------------------
 
-_log = log_to_stderr("ardupilot-json")
+_log = backend_io.log_to_stderr("ardupilot-json")
 
 
 class _Io:
@@ -254,6 +232,13 @@ class _Io:
         self.first_mono_ns: int | None = None
         self.first_frame_count = 0
 
+    def status(self) -> dict:
+        """What the I/O adds to the core's status."""
+        st: dict = {"bad_packets": self.bad_packets}
+        if self.frames and self.first_mono_ns is not None:
+            st["wall_frames_per_s"] = self.wall_frames_per_s()
+        return st
+
     def wall_frames_per_s(self) -> float | None:
         if not (self.frames and self.first_mono_ns is not None):
             return None
@@ -263,15 +248,6 @@ class _Io:
 
 def _control(core: JsonPhysics, io: _Io, req: dict) -> dict:
     cmd = req.get("cmd")
-    if cmd == "status":
-        st = core.status()
-        st["mono_ns"] = time.monotonic_ns()
-        st["bad_packets"] = io.bad_packets
-        if io.frames and io.first_mono_ns is not None:
-            st["wall_frames_per_s"] = io.wall_frames_per_s()
-        return st
-    if cmd == "motor":
-        return motor_control(core.physics, req)
     if cmd == "servo_match":
         # first frame received at or after since_mono_ns whose motor PWMs are all within tolerance of pwm_us
         since, want, tol = req.get("since_mono_ns"), req.get("pwm_us"), req.get("tolerance_us", 1)
@@ -285,45 +261,31 @@ def _control(core: JsonPhysics, io: _Io, req: dict) -> dict:
         since, limit = req.get("since_mono_ns", 0), min(int(req.get("limit", 500)), 1500)
         rows = [[m, f, t, list(p)] for m, f, t, p in io.frames if m >= since][:limit]
         return {"rows": rows}
-    return {"error": f"cmd = {cmd!r} (allowed: status, motor, servo_match, servo_log)"}
+    return backend_io.control_reply(core, req, io.status(), own=("servo_match", "servo_log"))
 
 
-def serve(
-    core: JsonPhysics,
-    *,
-    bind: tuple[str, int],
-    control_bind: tuple[str, int] | None = None,
-    fail_at: tuple[int, float] | None = None,
-    duration_s: float | None = None,
-    stats_interval_s: float = 10.0,
-) -> dict:
+def serve(core: JsonPhysics, opts: backend_io.ServeOptions) -> dict:
     """Answer servo packets until SIGINT/SIGTERM (or ``duration_s`` of sim time); returns the final status."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.bind(bind)  # no SO_REUSEADDR: a second backend on the port is an error, not a silent thief
-    except OSError as exc:
-        sock.close()
-        raise OSError(f"cannot bind the JSON physics port {bind[0]}:{bind[1]}: {exc}") from None
+    # no SO_REUSEADDR: a second backend on the port is an error, not a silent thief
+    sock = backend_io.bound_socket(socket.SOCK_DGRAM, opts.bind, "JSON physics")
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    ctrl = bind_control(control_bind, sock)
-    stop = []
+    ctrl = backend_io.bind_control(opts.control_bind, sock)
+    with backend_io.StopSignals() as stop:
+        return _serve(core, opts, sock, ctrl, stop)
 
-    def _stop(signum, _frame):
-        stop.append(signum)
 
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+def _serve(core: JsonPhysics, opts: backend_io.ServeOptions, sock, ctrl, stop) -> dict:
+    fail_at = opts.fail_at
 
     def drain() -> None:
-        for e in core.events:
-            _log(e)
-        core.events.clear()
+        backend_io.drain_events(core, _log)
 
     io = _Io()
     peer = None
     ctrl_txt = f"; control {ctrl.getsockname()[0]}:{ctrl.getsockname()[1]}" if ctrl else ""
     _log(f"ready: json bind {sock.getsockname()[0]}:{sock.getsockname()[1]}{ctrl_txt}")
     rlist = [sock, ctrl] if ctrl else [sock]
-    next_stats = time.monotonic() + stats_interval_s
+    next_stats = time.monotonic() + opts.stats_interval_s
     frames_at_stats, mono_at_stats = 0, time.monotonic()
     servo_idx = core.servo_of_motor
     try:
@@ -355,13 +317,11 @@ def serve(
                         io.first_mono_ns, io.first_frame_count = mono, pkt.frame_count
                     io.frames.append((mono, pkt.frame_count, core.t_s, tuple(pkt.pwm_us[c] for c in servo_idx)))
                 drain()
-                if fail_at is not None and core.t_s >= fail_at[1] and not core.failed[fail_at[0] - 1]:
-                    core.set_failed(fail_at[0], True)
-                    fail_at = None
-                if duration_s is not None and core.t_s >= duration_s:
+                fail_at = backend_io.fail_when_due(core, fail_at)
+                if opts.duration_s is not None and core.t_s >= opts.duration_s:
                     break
             if ctrl is not None and ctrl in ready:
-                answer_control(ctrl, lambda req: _control(core, io, req), drain, _log)
+                backend_io.answer_control(ctrl, lambda req: _control(core, io, req), drain, _log)
             now = time.monotonic()
             if now >= next_stats:
                 n = core.counters["frames"]
@@ -369,53 +329,36 @@ def serve(
                     _log(
                         f"sim {core.t_s:.1f} s, {n} frames, {(n - frames_at_stats) / (now - mono_at_stats):.0f} frames/s wall, counters {core.counters}"
                     )
-                frames_at_stats, mono_at_stats, next_stats = n, now, now + stats_interval_s
+                frames_at_stats, mono_at_stats, next_stats = n, now, now + opts.stats_interval_s
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        sock.close()
-        if ctrl is not None:
-            ctrl.close()
-    st = core.status()
-    st["bad_packets"] = io.bad_packets
-    if io.frames and io.first_mono_ns is not None:
-        st["wall_frames_per_s"] = io.wall_frames_per_s()
-    return st
+        backend_io.close_all(sock, ctrl)
+    return {**core.status(), **io.status()}
 
 
 # ---- command line --------------------------------------------------------------------------
 
 
 def cmd_ardupilot_json(args) -> int:
-    cfg = load_backend_config(args.config or DEFAULT_CONFIG)
-    sitl, af = load_for_cli(args, cfg)
-    check_seed_and_instance(args, "ArduPilot's -I")
-    core = JsonPhysics(cfg, sitl, af, seed=args.seed)
-    for m in args.fail_motor or ():
-        core.set_failed(m, True)
-    fail_at = parse_fail_at(args.fail_at)
+    cfg, core = backend_io.make_core(args, load_backend_config, DEFAULT_CONFIG, JsonPhysics, "ArduPilot's -I")
     bind = (args.bind or cfg.link.bind_host, cfg.link.base_port + 10 * args.instance)
     if args.port is not None:
         bind = (bind[0], args.port)
-    control = host_port(args.control, "--control") if args.control else None
-    _log(
-        f"airframe {af.name}, gyroscopics {sitl.vehicle.gyroscopics}, seed {core.seed}, wind {list(sitl.wind.wind_ned_m_s)} m/s "
-        f"gusts {sitl.wind.gust_sd_m_s} m/s, "
-        f"servo of motor 1..4: {[c + 1 for c in core.servo_of_motor]}, PWM {cfg.pwm.min_us}..{cfg.pwm.max_us} us -> 0..{af.motor_speed_max_rad_s:g} rad/s"
+    banner = (
+        f"servo of motor 1..4: {[c + 1 for c in core.servo_of_motor]}, "
+        f"PWM {cfg.pwm.min_us}..{cfg.pwm.max_us} us -> 0..{core.physics.w_max:g} rad/s"
     )
-    try:
-        final = serve(core, bind=bind, control_bind=control, fail_at=fail_at, duration_s=args.duration)
-    except OSError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return finish_cli(final, args, _log)
+    return backend_io.run_backend(args, core, serve, bind, banner, _log)
 
 
 def add_cli(sub) -> None:
     """Register ``sitl ardupilot-json`` on the ``sitl`` command's subparsers."""
-    p = sub.add_parser("ardupilot-json", help="our physics as ArduPilot SITL's JSON backend (arducopter --model JSON:127.0.0.1)")
-    p.add_argument("--config", help="backend config TOML (default: sitl/data/ardupilot/json_backend.toml)")
-    add_common_cli(p, instance_help="ArduPilot instance (-I N): listen on base_port + 10 N")
+    p = backend_io.add_backend_parser(
+        sub,
+        "ardupilot-json",
+        cmd_ardupilot_json,
+        help="our physics as ArduPilot SITL's JSON backend (arducopter --model JSON:127.0.0.1)",
+        config_help="backend config TOML (default: sitl/data/ardupilot/json_backend.toml)",
+        instance_help="ArduPilot instance (-I N): listen on base_port + 10 N",
+        control_help="UDP JSON control/status port (status, motor failure, servo log)",
+    )
     p.add_argument("--port", type=int, help="UDP port instead of base_port + 10 x instance")
-    p.add_argument("--control", metavar="HOST:PORT", help="UDP JSON control/status port (status, motor failure, servo log)")
-    p.set_defaults(func=cmd_ardupilot_json)

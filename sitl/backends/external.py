@@ -11,19 +11,15 @@ and gusts of ``sitl/data/sitl.toml`` (:mod:`sitl.model.wind`), motor failures on
 is one physics frame.  Each backend composes one and keeps only its protocol: how its outputs
 become rotor speed commands, and which sensor messages it makes of the state.
 
-Below the core: the configuration and the command-line pieces both backends share (their config
-files, output-to-motor matching, ``--fail-at``, the control port).
+Below the core: the configuration both backends share (the head of their config files, the
+output-to-motor matching).  Their shared I/O and command-line pieces are :mod:`sitl.backends.backend_io`.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import socket
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -34,7 +30,8 @@ from sitl.model.config import SitlConfig, load_sitl_config
 from sitl.model.failures import MOTOR_OFF, apply_health
 from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
 from sitl.model.sensors import MeanAcceleration
-from sitl.model.touchdown import AirborneTracker, Ground, Touchdown, rest_down_m
+from sitl.model.start import resting_state
+from sitl.model.touchdown import AirborneTracker, Ground, Touchdown
 from sitl.model.wind import Wind
 
 # children of SeedSequence(seed): the ArduPilot backend's sensor noise, the gusts, the PX4 backend's sensor noise
@@ -73,7 +70,7 @@ class ExternalPhysics:
     def reset(self) -> None:
         """The vehicle at rest on the ground at the origin, heading north, sim time 0, the noise and gusts from their seeds."""
         af, sitl = self.af, self.sitl
-        state = State.at_rest(pos_ned_m=(0.0, 0.0, rest_down_m(af, self.ground_down_m, self.env.contact_stiffness_n_m)))
+        state = resting_state(af, self.ground_down_m, self.env.contact_stiffness_n_m)
         self.plant = Plant(af, state, gyroscopics=sitl.vehicle.gyroscopics, env=self.env)
         self._apply_health()
         streams = np.random.SeedSequence(self.seed).spawn(max(GUST_STREAM, self.noise_stream) + 1)
@@ -88,10 +85,6 @@ class ExternalPhysics:
     @property
     def t_s(self) -> float:
         return self.t_ns * 1e-9
-
-    @property
-    def x(self) -> np.ndarray:
-        return self.plant.x
 
     @property
     def airborne(self) -> bool:
@@ -180,7 +173,7 @@ class ExternalBackend:
 
     seed = property(lambda self: self.physics.seed)
     t_s = property(lambda self: self.physics.t_s)
-    x = property(lambda self: self.physics.x)
+    x = property(lambda self: self.physics.plant.x)
     airborne = property(lambda self: self.physics.airborne)
     failed = property(lambda self: self.physics.failed)
     touchdowns = property(lambda self: self.physics.touchdowns)
@@ -215,12 +208,14 @@ class ServoMotor:
     spin: str = spec(choices=("cw", "ccw"))
 
 
-class BackendFiles:
-    """What a backend config file names: the SITL config and the airframe (paths relative to the file)."""
+@dataclass(frozen=True)
+class BackendConfig:
+    """What both backend config files start with: the SITL config and the airframe (paths relative to
+    the file) and the link; each backend's adds its own tables and ``base_dir``."""
 
-    sitl: str
-    airframe: str
-    base_dir: str
+    sitl: str = spec()
+    airframe: str = spec()
+    link: BackendLinkConfig = spec()
 
     def load_sitl(self) -> SitlConfig:
         return load_sitl_config(resolve(self.sitl, self.base_dir))
@@ -244,111 +239,3 @@ def output_map(outputs: Sequence[ServoMotor], airframe: Airframe, source: str = 
             )
         out.append(hits[0].servo - 1)
     return tuple(out)
-
-
-# ---- command line and I/O pieces both backends share ----------------------------------------
-
-
-def parse_fail_at(text: str | None) -> tuple[int, float] | None:
-    """``--fail-at MOTOR@SIM_S`` (both physics backends' commands), checked, or None."""
-    if not text:
-        return None
-    motor_text, _, t_text = text.partition("@")
-    try:
-        fail_at = (int(motor_text), float(t_text))
-    except ValueError:
-        raise ConfigError("--fail-at", "fail-at", text, "MOTOR@SIM_S, e.g. 2@60", "is not valid") from None
-    if not (1 <= fail_at[0] <= 4 and math.isfinite(fail_at[1]) and fail_at[1] >= 0.0):
-        raise ConfigError("--fail-at", "fail-at", text, "motor 1..4 and a sim time >= 0 s", "is out of range")
-    return fail_at
-
-
-def host_port(text: str, flag: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ConfigError(flag, flag.lstrip("-"), text, "HOST:PORT with PORT 0..65535", "is not valid")
-    return host or "127.0.0.1", int(port)
-
-
-def check_seed_and_instance(args, instance_of: str) -> None:
-    """``--seed`` and ``--instance`` in range (``instance_of``: the firmware's own flag, for the message)."""
-    if args.seed is not None and not 0 <= args.seed <= 2**32 - 1:
-        raise ConfigError("--seed", "seed", args.seed, "0..4294967295", "is out of range")
-    if not 0 <= args.instance <= 100:
-        raise ConfigError("--instance", "instance", args.instance, f"0..100 ({instance_of})", "is out of range")
-
-
-def load_for_cli(args, cfg: BackendFiles) -> tuple[SitlConfig, Airframe]:
-    """The SITL config and airframe of a backend command: ``--sitl`` and ``--airframe``, else the config's."""
-    sitl = load_sitl_config(args.sitl) if args.sitl else cfg.load_sitl()
-    af = load_airframe(args.airframe) if args.airframe else cfg.load_airframe()
-    return sitl, af
-
-
-def bind_control(control_bind: tuple[str, int] | None, close_on_error) -> socket.socket | None:
-    """The UDP JSON control port (None: none); a port taken closes ``close_on_error`` and raises OSError."""
-    if control_bind is None:
-        return None
-    ctrl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        ctrl.bind(control_bind)
-    except OSError as exc:
-        close_on_error.close()
-        ctrl.close()
-        raise OSError(f"cannot bind the control port {control_bind[0]}:{control_bind[1]}: {exc}") from None
-    return ctrl
-
-
-def answer_control(ctrl: socket.socket, handle, drain_events, log) -> None:
-    """Read one control request, answer it with ``handle(request dict)``, log the core's events."""
-    data, addr = ctrl.recvfrom(4096)
-    try:
-        req = json.loads(data)
-        rep = handle(req) if isinstance(req, dict) else {"error": "request is not a JSON object"}
-    except (ValueError, TypeError) as exc:
-        rep = {"error": str(exc)}
-    drain_events()
-    try:
-        ctrl.sendto(json.dumps(rep).encode(), addr)
-    except OSError as exc:
-        log(f"control reply to {addr} failed: {exc}")
-
-
-def motor_control(core: ExternalPhysics, req: dict) -> dict:
-    """The control port's ``motor`` request: fail or restore an airframe motor in the physics."""
-    motor, failed = req.get("motor"), req.get("failed")
-    if not isinstance(failed, bool):
-        return {"error": f"failed = {failed!r} (allowed: true or false)"}
-    core.set_failed(motor, failed)
-    return {"ok": True, "failed_motors": core.failed_motors, "sim_time_s": core.t_s}
-
-
-def finish_cli(final: dict, args, log) -> int:
-    """Log the final status of a backend run and write it to ``--report``."""
-    log(f"stopped at sim {final['sim_time_s']:.2f} s, counters {final['counters']}, touchdowns {len(final['touchdowns'])}")
-    if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(final, indent=2) + "\n")
-    return 0
-
-
-def add_common_cli(p, instance_help: str) -> None:
-    """The options both backend commands take (the firmware-specific ones are added by each)."""
-    p.add_argument("--airframe", help="airframe TOML instead of the config's")
-    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts, seed, gyroscopics) instead of the config's")
-    p.add_argument("--instance", type=int, default=0, help=instance_help)
-    p.add_argument("--bind", help="host to listen on (default: the config's, 127.0.0.1)")
-    p.add_argument("--seed", type=int, help="noise/gust seed instead of the SITL config's")
-    p.add_argument(
-        "--fail-motor", type=int, action="append", metavar="N", help="airframe motor N is off in the physics from the start"
-    )
-    p.add_argument("--fail-at", metavar="MOTOR@SIM_S", help="turn airframe motor MOTOR off in the physics at sim time SIM_S")
-    p.add_argument("--duration", type=float, help="stop after this many seconds of sim time")
-    p.add_argument("--report", help="write the final status (JSON) here on exit")
-
-
-def log_to_stderr(prefix: str):
-    def log(text: str) -> None:
-        print(f"{prefix}: {text}", file=sys.stderr, flush=True)
-
-    return log

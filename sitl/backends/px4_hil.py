@@ -33,9 +33,7 @@ from __future__ import annotations
 
 import math
 import select
-import signal
 import socket
-import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -48,25 +46,8 @@ from failsafe.model.airframe import Airframe
 from failsafe.model.resources import data_file
 from failsafe.model.rotation import frd_from_ned, tilt_deg
 from failsafe.model.specs import ConfigError, load_with_base_dir, spec
-from sitl.backends.external import (
-    NOISE_STREAM_PX4,
-    BackendFiles,
-    BackendLinkConfig,
-    ExternalBackend,
-    ExternalPhysics,
-    ServoMotor,
-    add_common_cli,
-    answer_control,
-    bind_control,
-    check_seed_and_instance,
-    finish_cli,
-    host_port,
-    load_for_cli,
-    log_to_stderr,
-    motor_control,
-    output_map,
-    parse_fail_at,
-)
+from sitl.backends import backend_io, external
+from sitl.backends.external import ExternalBackend, ExternalPhysics, ServoMotor
 from sitl.model import geodesy
 from sitl.model.config import SitlConfig
 from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL
@@ -97,12 +78,15 @@ PX4_QUAD_X = (
 
 @dataclass(frozen=True)
 class Px4RatesConfig:
+    """``[rates]``: the lockstep step (one sensor period, in ``physics_substeps`` Plant steps), the
+    message rates (divisors of the sensor rate) and how long a step waits for PX4's outputs."""
+
     sensor_rate_hz: int = spec(ge=100, le=1000, unit="Hz")
+    physics_substeps: int = spec(ge=1, le=20)
     baro_rate_hz: int = spec(ge=1, le=1000, unit="Hz")
     gps_rate_hz: int = spec(ge=1, le=50, unit="Hz")
     state_rate_hz: int = spec(ge=0, le=1000, unit="Hz")
     lockstep_wait_s: float = spec(gt=0.0, le=10.0, unit="s")
-    physics_substeps: int = spec(ge=1, le=20)
 
     def _validate(self, source: str, prefix: str) -> None:
         for name in ("baro_rate_hz", "gps_rate_hz", "state_rate_hz"):
@@ -122,10 +106,7 @@ class Px4SensorsConfig:
 
 
 @dataclass(frozen=True)
-class Px4SimConfig(BackendFiles):
-    sitl: str = spec()
-    airframe: str = spec()
-    link: BackendLinkConfig = spec()
+class Px4SimConfig(external.BackendConfig):
     rates: Px4RatesConfig = spec()
     sensors: Px4SensorsConfig = spec()
     base_dir: str = spec(default=".")
@@ -152,8 +133,8 @@ class Px4Physics(ExternalBackend):
 
     def __init__(self, cfg: Px4SimConfig, sitl: SitlConfig, airframe: Airframe, *, seed: int | None = None):
         self.px4 = cfg
-        self.servo_of_motor = output_map(PX4_QUAD_X, airframe, "PX4 quad-X outputs")
-        self.physics = ExternalPhysics(sitl, airframe, seed=seed, noise_stream=NOISE_STREAM_PX4)
+        self.servo_of_motor = external.output_map(PX4_QUAD_X, airframe, "PX4 quad-X outputs")
+        self.physics = ExternalPhysics(sitl, airframe, seed=seed, noise_stream=external.NOISE_STREAM_PX4)
         sp, sv, sa, sw, sf = sitl.noise.sd
         sens = cfg.sensors
         # one HIL_SENSOR's draws, in order; HIL_GPS's velocity draws three more when it is due
@@ -166,7 +147,7 @@ class Px4Physics(ExternalBackend):
         self.controls = (0.0,) * 16
         self.motor_cmd_rad_s = np.zeros(4)
         self.accel_period_ned = np.zeros(3)  # mean NED acceleration over the last sensor period, m/s^2
-        self._period_accel = MeanAcceleration(self.physics.x[X_VEL : X_VEL + 3])
+        self._period_accel = MeanAcceleration(self.physics.plant.x[X_VEL : X_VEL + 3])
 
     def motor_commands(self, controls) -> np.ndarray:
         out = self.motor_cmd_rad_s
@@ -186,11 +167,11 @@ class Px4Physics(ExternalBackend):
         """One sensor period of physics (``physics_substeps`` Plant steps) with the last outputs PX4 sent."""
         p = self.physics
         n = self.px4.rates.physics_substeps
-        self._period_accel.start(p.x[X_VEL : X_VEL + 3])
+        self._period_accel.start(p.plant.x[X_VEL : X_VEL + 3])
         t0 = p.t_ns
         for _ in range(n):
             p.step(self.px4.rates.sensor_rate_hz * n, self.motor_commands(self.controls))
-        self.accel_period_ned = self._period_accel.end(p.x[X_VEL : X_VEL + 3], (p.t_ns - t0) * 1e-9)
+        self.accel_period_ned = self._period_accel.end(p.plant.x[X_VEL : X_VEL + 3], (p.t_ns - t0) * 1e-9)
         self.step_index += 1
         p.counters["frames"] += 1
 
@@ -205,7 +186,7 @@ class Px4Physics(ExternalBackend):
     def messages(self) -> list:
         """The MAVLink messages due after the current step (HIL_SENSOR always; baro, GPS, state at their rates)."""
         rates, sens = self.px4.rates, self.px4.sensors
-        x = self.physics.x
+        x = self.physics.plant.x
         n = self.step_index
         r = self.noise.draw()
         q = (float(x[X_QUAT]), float(x[X_QUAT + 1]), float(x[X_QUAT + 2]), float(x[X_QUAT + 3]))
@@ -288,7 +269,7 @@ def _i16(v: float) -> int:
     return max(-32767, min(32767, int(round(v))))
 
 
-_log = log_to_stderr("px4-sim")
+_log = backend_io.log_to_stderr("px4-sim")
 
 
 class _Io:
@@ -305,13 +286,6 @@ class _Io:
 
 def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
     cmd = req.get("cmd")
-    if cmd == "status":
-        st = core.status()
-        st["mono_ns"] = time.monotonic_ns()
-        st["actuator_messages"] = io.received
-        return st
-    if cmd == "motor":
-        return motor_control(core.physics, req)
     if cmd == "wind":
         try:
             core.set_wind(req.get("wind_ned_m_s"), req.get("gust_sd_m_s", 0.0))
@@ -340,30 +314,21 @@ def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
         if quat:  # with the attitude quaternion: half as many rows fit in one datagram
             return {"rows": [list(r) for r in io.truth if r[0] >= since][:500]}  # < 64 kB: one datagram
         return {"rows": [list(r[:3]) for r in io.truth if r[0] >= since][:1000]}
-    return {"error": f"cmd = {cmd!r} (allowed: status, motor, wind, pace, controls_log, truth_log)"}
+    own = ("wind", "pace", "controls_log", "truth_log")
+    return backend_io.control_reply(core, req, {"actuator_messages": io.received}, own)
 
 
-def serve(
-    core: Px4Physics,
-    *,
-    bind: tuple[str, int],
-    control_bind: tuple[str, int] | None = None,
-    fail_at: tuple[int, float] | None = None,
-    duration_s: float | None = None,
-    stats_interval_s: float = 10.0,
-) -> dict:
+def serve(core: Px4Physics, opts: backend_io.ServeOptions) -> dict:
     """Accept PX4's connection and run the lockstep loop until SIGINT/SIGTERM, PX4 closing, or ``duration_s``."""
-    lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT of a previous run only; a live listener still fails
-    try:
-        lsock.bind(bind)
-    except OSError as exc:
-        lsock.close()
-        raise OSError(f"cannot bind the simulator port {bind[0]}:{bind[1]}: {exc}") from None
+    lsock = backend_io.bound_socket(socket.SOCK_STREAM, opts.bind, "simulator", reuse=True)
     lsock.listen(1)
-    ctrl = bind_control(control_bind, lsock)
-    stop: list[int] = []
-    old = {s: signal.signal(s, lambda signum, _f: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    ctrl = backend_io.bind_control(opts.control_bind, lsock)
+    with backend_io.StopSignals() as stop:
+        return _serve(core, opts, lsock, ctrl, stop)
+
+
+def _serve(core: Px4Physics, opts: backend_io.ServeOptions, lsock, ctrl, stop) -> dict:
+    fail_at = opts.fail_at
     io = _Io()
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=51)  # MAV_COMP_ID_SIM? PX4 ignores the sender ids here
     mav.robust_parsing = True
@@ -373,12 +338,10 @@ def serve(
     core.counters.update(late_steps=0, bad_messages=0)
 
     def drain() -> None:
-        for e in core.events:
-            _log(e)
-        core.events.clear()
+        backend_io.drain_events(core, _log)
 
     def handle_ctrl() -> None:
-        answer_control(ctrl, lambda req: _control(core, io, req), drain, _log)
+        backend_io.answer_control(ctrl, lambda req: _control(core, io, req), drain, _log)
 
     got_first = False
 
@@ -438,14 +401,12 @@ def serve(
             if ctrl is not None and ctrl in ready:
                 handle_ctrl()
         next_wall = rt_next = time.monotonic()
-        next_stats = time.monotonic() + stats_interval_s
+        next_stats = time.monotonic() + opts.stats_interval_s
         frames_at_stats, mono_at_stats = 0, time.monotonic()
         closed = False
         while not stop and not closed:
             core.step()
-            if fail_at is not None and core.t_s >= fail_at[1]:
-                core.set_failed(fail_at[0], True)
-                fail_at = None
+            fail_at = backend_io.fail_when_due(core, fail_at)
             drain()
             try:
                 conn.sendall(b"".join(m.pack(mav) for m in core.messages()))
@@ -489,7 +450,7 @@ def serve(
                         break
             else:
                 rt_next = time.monotonic()
-            if duration_s is not None and core.t_s >= duration_s:
+            if opts.duration_s is not None and core.t_s >= opts.duration_s:
                 break
             now = time.monotonic()
             if now >= next_stats:
@@ -498,15 +459,9 @@ def serve(
                     f"sim {core.t_s:.1f} s, {(n - frames_at_stats) / (now - mono_at_stats):.0f} steps/s wall, "
                     f"armed {core.armed}, alt {-core.x[X_POS + 2]:.2f} m, counters {core.counters}"
                 )
-                frames_at_stats, mono_at_stats, next_stats = n, now, now + stats_interval_s
+                frames_at_stats, mono_at_stats, next_stats = n, now, now + opts.stats_interval_s
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if conn is not None:
-            conn.close()
-        lsock.close()
-        if ctrl is not None:
-            ctrl.close()
+        backend_io.close_all(conn, lsock, ctrl)
     st = core.status()
     st["actuator_messages"] = io.received
     return st
@@ -516,32 +471,20 @@ def serve(
 
 
 def cmd_px4_sim(args) -> int:
-    cfg = load_px4_sim_config(args.config or DEFAULT_CONFIG)
-    sitl, af = load_for_cli(args, cfg)
-    check_seed_and_instance(args, "px4 -i N")
-    core = Px4Physics(cfg, sitl, af, seed=args.seed)
-    for m in args.fail_motor or ():
-        core.set_failed(m, True)
-    fail_at = parse_fail_at(args.fail_at)
+    cfg, core = backend_io.make_core(args, load_px4_sim_config, DEFAULT_CONFIG, Px4Physics, "px4 -i N")
     bind = (args.bind or cfg.link.bind_host, cfg.link.base_port + args.instance)
-    control = host_port(args.control, "--control") if args.control else None
-    _log(
-        f"airframe {af.name}, gyroscopics {sitl.vehicle.gyroscopics}, seed {core.seed}, wind {list(sitl.wind.wind_ned_m_s)} m/s "
-        f"gusts {sitl.wind.gust_sd_m_s} m/s, {cfg.rates.sensor_rate_hz} Hz lockstep, outputs 1..4 -> motors 1..4, "
-        f"0..1 -> 0..{af.motor_speed_max_rad_s:g} rad/s"
-    )
-    try:
-        final = serve(core, bind=bind, control_bind=control, fail_at=fail_at, duration_s=args.duration)
-    except OSError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return finish_cli(final, args, _log)
+    banner = f"{cfg.rates.sensor_rate_hz} Hz lockstep, outputs 1..4 -> motors 1..4, 0..1 -> 0..{core.physics.w_max:g} rad/s"
+    return backend_io.run_backend(args, core, serve, bind, banner, _log)
 
 
 def add_cli(sub) -> None:
     """Register ``sitl px4-sim`` on the ``sitl`` command's subparsers."""
-    p = sub.add_parser("px4-sim", help="our physics as PX4 SITL's simulator (simulator_mavlink, TCP 4560 + instance, lockstep)")
-    p.add_argument("--config", help="simulator config TOML (default: sitl/data/px4/px4_sim.toml)")
-    add_common_cli(p, instance_help="PX4 instance (px4 -i N): listen on TCP base_port + N")
-    p.add_argument("--control", metavar="HOST:PORT", help="UDP JSON control/status port (status, motor failure, controls log)")
-    p.set_defaults(func=cmd_px4_sim)
+    backend_io.add_backend_parser(
+        sub,
+        "px4-sim",
+        cmd_px4_sim,
+        help="our physics as PX4 SITL's simulator (simulator_mavlink, TCP 4560 + instance, lockstep)",
+        config_help="simulator config TOML (default: sitl/data/px4/px4_sim.toml)",
+        instance_help="PX4 instance (px4 -i N): listen on TCP base_port + N",
+        control_help="UDP JSON control/status port (status, motor failure, controls log)",
+    )

@@ -22,13 +22,14 @@ from failsafe.control.planner import PEAK_VELOCITY_FACTOR, Line, Plan
 from failsafe.model.airframe import Airframe
 from failsafe.model.record import FlightRecord
 from failsafe.model.resources import data_file
-from failsafe.model.rotation import quat_from_euler, tilt_deg
+from failsafe.model.rotation import tilt_deg
 from sitl.harness.metrics import tracking_metrics
 from sitl.harness.scenario import Scenario
 from sitl.model.config import load_sitl_config
 from sitl.model.failures import UNDRIVEN, apply_health
-from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import WhiteNoise
+from sitl.model.start import flying_state
 from sitl.model.touchdown import Ground, Touchdown
 from sitl.model.wind import Wind
 from sitl.vehicle.autopilot import Autopilot, Measurement
@@ -113,7 +114,6 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
         full = Plan(plan.segments + [landing_descent(site, plant_af, sc)])
 
     st = sc.start
-    q0 = quat_from_euler(*(math.radians(a) for a in st.euler_deg))
     w_hover = model.hover_motor_speed_birotor_rad_s
     motors0 = [0.0] * 4
     if st.reaction_delay_s > 0.0:
@@ -131,13 +131,7 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
         autopilot.armed, autopilot.mode = True, "hold"
         autopilot.hold_pos = tuple(float(v) for v in st.pos_ned_m)
         autopilot.yaw_sp = math.radians(st.euler_deg[2])
-    state0 = State(
-        np.array(st.pos_ned_m, float),
-        np.array(st.vel_ned_m_s, float),
-        np.array(q0, float),
-        np.array(st.omega_frd_rad_s, float),
-        np.array(motors0, float),
-    )
+    state0 = flying_state(st.pos_ned_m, st.vel_ned_m_s, st.euler_deg, st.omega_frd_rad_s, motors0)
     ground = Ground(plant_af, sc.touchdown.ground_down_m)
     env = sc.wind.environment(ground.ground_down_m)
     if st.reaction_delay_s > 0.0 and coasting:

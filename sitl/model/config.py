@@ -229,24 +229,17 @@ class SitlConfig:
     base_dir: str = spec(default=".")
 
     def _validate(self, source: str, prefix: str) -> None:
-        ratio = self.vehicle.control_period_s / self.vehicle.physics_dt_s
-        if not math.isclose(ratio, round(ratio), abs_tol=1e-9):
-            raise ConfigError(
-                source,
-                prefix + "vehicle.control_period_s",
-                self.vehicle.control_period_s,
-                f"a whole multiple of vehicle.physics_dt_s = {self.vehicle.physics_dt_s}",
-                "is not a multiple of the physics step",
-            )
-        lat_steps = self.vehicle.output_latency_s / self.vehicle.physics_dt_s
-        if not math.isclose(lat_steps, round(lat_steps), abs_tol=1e-6):
-            raise ConfigError(
-                source,
-                prefix + "vehicle.output_latency_s",
-                self.vehicle.output_latency_s,
-                f"a whole multiple of vehicle.physics_dt_s = {self.vehicle.physics_dt_s}",
-                "is not a multiple of the physics step",
-            )
+        # a whole number of physics steps (the latency to within 1e-6 of one)
+        for name, tol in (("control_period_s", 1e-9), ("output_latency_s", 1e-6)):
+            steps = getattr(self.vehicle, name) / self.vehicle.physics_dt_s
+            if not math.isclose(steps, round(steps), abs_tol=tol):
+                raise ConfigError(
+                    source,
+                    prefix + f"vehicle.{name}",
+                    getattr(self.vehicle, name),
+                    f"a whole multiple of vehicle.physics_dt_s = {self.vehicle.physics_dt_s}",
+                    "is not a multiple of the physics step",
+                )
         for name in ("physics_dt_s", "control_period_s"):
             us = getattr(self.vehicle, name) * 1e6
             if not math.isclose(us, round(us), abs_tol=1e-6):

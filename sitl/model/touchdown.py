@@ -1,4 +1,4 @@
-"""The ground: the vehicle at rest on it, its lift-off and its touchdown, shared by the offline
+"""The ground: the vehicle's lift-off from it and its touchdown, shared by the offline
 runner, the SITL vehicle and the firmware backends.
 
 The vehicle is *airborne* once its lowest point (a landing-gear point under a motor, or the
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from failsafe.model.airframe import Airframe
 from failsafe.model.rotation import quat_to_rotmat, tilt_deg
-from sitl.model.physics import X_POS, X_QUAT, X_VEL, Environment
+from sitl.model.physics import X_POS, X_QUAT, X_VEL
 
 LANDED_MAX_VERTICAL_SPEED_M_S = 1.0
 LANDED_MAX_TILT_DEG = 30.0
@@ -52,13 +52,6 @@ class Touchdown:
 def classify_touchdown(vertical_speed_m_s: float, tilt_deg_: float) -> str:
     ok = vertical_speed_m_s <= LANDED_MAX_VERTICAL_SPEED_M_S and tilt_deg_ <= LANDED_MAX_TILT_DEG
     return "landed" if ok else "crashed"
-
-
-def rest_down_m(airframe: Airframe, ground_down_m: float, contact_stiffness_n_m: float | None = None) -> float:
-    """NED z (m) of the CoM at rest, level, on the ground at ``ground_down_m``: the gear on the ground,
-    sunk by the static penetration of its four contact springs (default: the Environment's stiffness)."""
-    k = Environment.contact_stiffness_n_m if contact_stiffness_n_m is None else contact_stiffness_n_m
-    return ground_down_m - airframe.landing_gear_height_m + airframe.mass_kg * airframe.gravity_m_s2 / (4 * k)
 
 
 class Ground:

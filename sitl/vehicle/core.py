@@ -30,20 +30,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from failsafe.model.rotation import frd_from_ned, quat_from_euler
+from failsafe.model.rotation import frd_from_ned
 from failsafe.model.units import RAD_S_TO_RPM
 from sitl.model import geodesy
 from sitl.model.config import SitlConfig
 from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, apply_health, motor_speed_commands
-from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
+from sitl.model.start import flying_state, rest_down_m, resting_state
 from sitl.model.touchdown import (
     LANDED_MAX_TILT_DEG,
     LANDED_MAX_VERTICAL_SPEED_M_S,
     AirborneTracker,
     Ground,
     Touchdown,
-    rest_down_m,
 )
 from sitl.model.wind import Wind
 from sitl.vehicle.autopilot import ACCEPTED, DENIED, UNSUPPORTED, Autopilot, Measurement, Result
@@ -126,19 +126,11 @@ class Vehicle:
         for m in st.failed_motors:
             self.failed[m - 1] = self.failure_kind
         if st.kind == "ground":
-            q0 = quat_from_euler(0.0, 0.0, yaw)
-            state0 = State.at_rest(pos_ned_m=(st.pos_ned_m[0], st.pos_ned_m[1], rest_z), quat_wxyz=q0)
+            state0 = resting_state(af, vc.ground_down_m, self.env.contact_stiffness_n_m, st.pos_ned_m[:2], yaw)
         else:
-            q0 = quat_from_euler(*(math.radians(a) for a in st.euler_deg))
             wq = af.hover_motor_speed_quad_rad_s
             motors = [0.0 if f == MOTOR_OFF else wq for f in self.failed]
-            state0 = State(
-                np.array(st.pos_ned_m, float),
-                np.array(st.vel_ned_m_s, float),
-                np.array(q0, float),
-                np.array(st.omega_frd_rad_s, float),
-                np.array(motors, float),
-            )
+            state0 = flying_state(st.pos_ned_m, st.vel_ned_m_s, st.euler_deg, st.omega_frd_rad_s, motors)
         self.home_ned_m = (float(st.pos_ned_m[0]), float(st.pos_ned_m[1]), rest_z)
         self.plant = Plant(af, state0, gyroscopics=vc.gyroscopics, env=self.env, dt_s=vc.physics_dt_s)
         # a fourth child for the IMU samples between ticks: spawn(4)[:3] == spawn(3), so the
