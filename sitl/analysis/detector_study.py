@@ -2,10 +2,10 @@
 
 The healthy-quad controller (sitl/vehicle/autopilot.py) flies the plant (sitl/model/physics.py) at the
 IMU rate; every sample the detector (failsafe/core/model_detector.py) gets the gyro and the
-accelerometer (specific force, the interval mean as sitl/vehicle/core.py computes it) with
-white noise, and the commanded outputs, all rounded to float32 as MAVLink carries them
-(HIGHRES_IMU, ACTUATOR_OUTPUT_STATUS) with microsecond timestamps.  Wind with
-first-order Gauss-Markov gusts acts through the translational drag, as in sitl/vehicle/core.py.
+accelerometer (the specific force of the interval's mean acceleration, sitl/model/sensors.py, as the
+SITL vehicle measures it) with white noise, and the commanded outputs, all rounded to float32 as
+MAVLink carries them (HIGHRES_IMU, ACTUATOR_OUTPUT_STATUS) with microsecond timestamps.  Wind with
+first-order Gauss-Markov gusts (sitl/model/wind.py) acts through the translational drag.
 
 A failure is injected at a random physics step: ``motor_off`` leaves the propeller to
 coast down with the motor's spin-down constant (the ESC stops driving it),

@@ -81,8 +81,8 @@ class SensorReading(Measurement):
     and rates ``attitude_latency_s`` old, each with the [noise]) and the IMU's undelayed specific force
     and gyro."""
 
-    t_us: int = 0
-    specific_force_frd_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    t_us: int
+    specific_force_frd_m_s2: tuple[float, float, float]
     gyro_frd_rad_s: tuple[float, float, float] | None = None  # the IMU's (undelayed); None = omega_frd_rad_s
 
     def measurement(self) -> Measurement:
