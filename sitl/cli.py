@@ -410,6 +410,58 @@ def cmd_relay(args) -> int:
     return relay_main(listen, target, forward, back, args.seed, blackout, args.stats, directions)
 
 
+def sitl_reference() -> str:
+    """The SITL's files: its config, a scenario, a start state and the firmware backends' configs."""
+    from failsafe.model.resources import data_file
+    from failsafe.tools.configref import HEADER, markdown_table
+    from sitl.backends.ardupilot_json import JsonBackendConfig
+    from sitl.backends.px4_hil import Px4SimConfig
+    from sitl.harness.scenario import Scenario
+    from sitl.model.config import SitlConfig, StartConfig
+
+    parts = [
+        HEADER.format(command="sitl config-reference").replace("# Configuration reference", "# SITL configuration reference"),
+        markdown_table(
+            SitlConfig, data_file("sitl", "sitl.toml"), "The SITL vehicle: `sitl:sitl.toml`", "`sitl run --config FILE`."
+        ),
+        markdown_table(
+            StartConfig,
+            data_file("sitl", "starts", "hover.toml"),
+            "A start state: `sitl:starts/hover.toml`",
+            "`sitl run --start FILE`, or the `[start]` table of a SITL config.",
+        ),  # fmt: skip
+        markdown_table(
+            Scenario,
+            data_file("sitl", "scenarios", "hover_failure_x.toml"),
+            "A scenario: `sitl:scenarios/hover_failure_x.toml`",
+            "`sitl scenario FILE [--offline]`; the shipped value is this scenario's (the others are in `sitl/data/scenarios/`).",
+        ),  # fmt: skip
+        markdown_table(
+            JsonBackendConfig,
+            data_file("sitl", "ardupilot", "json_backend.toml"),
+            "ArduPilot's JSON backend: `sitl:ardupilot/json_backend.toml`",
+            "`sitl ardupilot-json --config FILE`: our physics for the real ArduCopter SITL.",
+        ),  # fmt: skip
+        markdown_table(
+            Px4SimConfig,
+            data_file("sitl", "px4", "px4_sim.toml"),
+            "PX4's HIL simulator: `sitl:px4/px4_sim.toml`",
+            "`sitl px4-sim --config FILE`: our physics for the real PX4 SITL.",
+        ),  # fmt: skip
+    ]
+    return "\n".join(parts)
+
+
+def cmd_config_reference(args) -> int:
+    text = sitl_reference()
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text, end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from failsafe import __version__
     from failsafe.control.controllers import REGISTRY
@@ -512,6 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_px4_cli(sub)  # px4-sim: our physics as PX4 SITL's simulator_mavlink peer
     add_px4_run_cli(sub)  # px4-run: the real PX4 SITL (+ agent) on it
 
+    cr = sub.add_parser(
+        "config-reference", help="print every SITL config key with its type, range, unit, default and source (Markdown)"
+    )
+    cr.add_argument("--out", help="write it to this file instead of stdout")
+    cr.set_defaults(func=cmd_config_reference)
     rl = sub.add_parser("relay", help="UDP impairment relay (loopback only): loss, delay, jitter, duplication, reordering")
     rl.add_argument("--listen", required=True, metavar="HOST:PORT", help="where the vehicle sends (a loopback address)")
     rl.add_argument("--target", required=True, metavar="HOST:PORT", help="where datagrams go on (the daemon's port)")

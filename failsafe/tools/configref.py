@@ -74,22 +74,24 @@ def file_comments(path: str | Path) -> dict[str, tuple[str, str]]:
     """(value as written, comment) of every key of a shipped TOML file, by dotted key (the comment lines
     indented under a key continue its comment; for an array of tables, the first table's)."""
     out: dict[str, tuple[str, str]] = {}
-    table, last = "", None
+    table, last, block = "", None, []
     for raw in Path(path).read_text().splitlines():
         line = raw.strip()
         if not line:
-            last = None
+            last, block = None, []
             continue
         m = _TABLE.match(line)
         if m:
             array = line.startswith("[[")
             table = m.group("name") + ("[]" if array else "")
-            last = None
+            last, block = None, []
             continue
         if line.startswith("#"):
             if last is not None and raw.startswith(" "):  # a continuation of the key's comment
                 value, comment = out[last]
                 out[last] = (value, f"{comment} {line.lstrip('#').strip()}".strip())
+            else:  # a block above the next key: its comment when it has none of its own
+                block.append(line.lstrip("#").strip())
             continue
         m = _KEY_LINE.match(line)
         if not m:
@@ -98,8 +100,9 @@ def file_comments(path: str | Path) -> dict[str, tuple[str, str]]:
         key = f"{table}.{m.group('key')}" if table else m.group("key")
         last = None
         if key not in out:
-            out[key] = (value.strip(), comment.strip())
+            out[key] = (value.strip(), comment.strip() or " ".join(block))
             last = key
+        block = []
     return out
 
 
