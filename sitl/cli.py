@@ -453,13 +453,9 @@ def sitl_reference() -> str:
 
 
 def cmd_config_reference(args) -> int:
-    text = sitl_reference()
-    if args.out:
-        Path(args.out).write_text(text)
-        print(f"wrote {args.out}")
-    else:
-        print(text, end="")
-    return 0
+    from failsafe.tools.configref import emit
+
+    return emit(sitl_reference(), args.out)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -262,17 +262,9 @@ def cmd_mavtool(args) -> int:
 
 
 def cmd_config_reference(args) -> int:
-    from failsafe.tools.configref import daemon_reference
+    from failsafe.tools.configref import daemon_reference, emit
 
-    text = daemon_reference()
-    if args.out:
-        from pathlib import Path
-
-        Path(args.out).write_text(text)
-        print(f"wrote {args.out}")
-    else:
-        print(text, end="")
-    return 0
+    return emit(daemon_reference(), args.out)
 
 
 INIT_FILES = ("failsafe.toml", "failsafe_ardupilot.toml", "failsafe_px4_dds.toml", "flyability.toml", "failsafe.service",

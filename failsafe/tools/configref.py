@@ -193,3 +193,13 @@ def daemon_reference() -> str:
         ),  # fmt: skip
     ]
     return "\n".join(parts)
+
+
+def emit(text: str, out: str | None) -> int:
+    """A ``config-reference`` command's output: to the file ``out`` (saying so), else to stdout."""
+    if out:
+        Path(out).write_text(text)
+        print(f"wrote {out}")
+    else:
+        print(text, end="")
+    return 0

@@ -596,6 +596,15 @@ def write_failed(results: list[dict], out_dir: Path) -> list[str]:
     return paths
 
 
+def _save(fig, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
 def plots(rows: list[dict], out_dir: Path) -> list[str]:
     import matplotlib
 
@@ -626,11 +635,7 @@ def plots(rows: list[dict], out_dir: Path) -> list[str]:
         ax.set_ylabel("survival (Wilson 95 %)")
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    p = out_dir / "survival_vs_factors.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(str(p))
+    paths.append(_save(fig, out_dir / "survival_vs_factors.png"))
     # 2-D projection: altitude against the reaction delay plus the motor time constant
     fig, ax = plt.subplots(figsize=(6, 4.5))
     x = [r["reaction_delay_s"] + r["motor_time_constant_s"] for r in rows]
@@ -644,11 +649,7 @@ def plots(rows: list[dict], out_dir: Path) -> list[str]:
     ax.set_ylabel("altitude at failure (m)")
     ax.legend()
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    p = out_dir / "cases_projection.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(str(p))
+    paths.append(_save(fig, out_dir / "cases_projection.png"))
     return paths
 
 
