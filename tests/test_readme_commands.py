@@ -1,10 +1,11 @@
-"""Every command the README shows runs here as a fresh process, with its documented flags.
+"""The commands README.md and docs/*.md show, run here as fresh processes with their documented flags.
 
 A fresh process is what catches an import cycle that the test suite's own import order
-hides (``failsafe design`` crashed on one).  The loopback commands (``sitl scenario`` without
-``--offline``, ``sitl run``, ``failsafe run``, ``failsafe inject``, ``failsafe plot``) run as
-processes in ``test_loopback.py``, ``test_sitl_process.py`` and ``test_daemon_input.py``; the
-dialect's regeneration check in ``test_mavlink_dialect.py``.
+hides (``failsafe design`` crashed on one).  ``test_docs_commands.py`` finds every command in the
+docs' code blocks and holds each to a test in its registry: most are here; the loopback commands
+(``sitl run``, ``failsafe run`` against a vehicle, ``failsafe inject``, ``failsafe plot``) run as
+processes in ``test_loopback.py``, ``test_operator.py``, ``test_sitl_process.py`` and
+``test_daemon_input.py``; the dialect's regeneration check in ``test_mavlink_dialect.py``.
 """
 
 from __future__ import annotations
@@ -13,43 +14,77 @@ import json
 import os
 import re
 import shutil
+import signal
+import socket
 import subprocess
+import sys
+import time
 
 import pytest
 
+from failsafe import __version__
 from sitl.harness.loopback import BIN
 
 from .conftest import ROOT, SITL_DATA
+from .sitl_proc import free_udp_port
 
-README = (ROOT / "README.md").read_text()
+GENERATED = {"configuration.md", "sitl-configuration.md"}  # the config references, kept by test_docs.py
+DOCS = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))] if p.name not in GENERATED)
+RESULTS = ROOT / "docs" / "results.md"  # where the tables that sitl table and sitl envelope rewrite live
 
 
 def run(*args, timeout=300):
     return subprocess.run(list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
-def test_readme_names_the_commands_tested_here():
+def test_the_docs_name_the_commands_tested_here():
     for cmd in (
         "failsafe airframe",
         "failsafe design --airframe",
+        "failsafe init",
+        "failsafe config-reference",
         "sitl scenario",
         "--offline",
         "sitl min-altitude",
-        "sitl table",
+        "sitl table --loopback --readme docs/results.md",
+        "sitl envelope --readme docs/results.md",
     ):
-        assert cmd in README, cmd
+        assert cmd in DOCS, cmd
 
 
-@pytest.mark.parametrize("tool", ["failsafe", "sitl"])
-def test_help(tool):
-    r = run(str(BIN / tool), "--help")
+def _subcommands(tool):
+    import argparse
+
+    if tool == "failsafe":
+        from failsafe.tools.cli import build_parser
+    else:
+        from sitl.cli import build_parser
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return sorted(sub.choices)
+
+
+@pytest.mark.parametrize("argv", [[tool] for tool in ("failsafe", "sitl")] + [[t, s] for t in ("failsafe", "sitl") for s in _subcommands(t)],
+                         ids=" ".join)  # fmt: skip
+def test_help(argv):
+    """Every command and subcommand starts as its own process: its imports resolve and its parser builds."""
+    r = run(str(BIN / argv[0]), *argv[1:], "--help", timeout=60)
     assert r.returncode == 0, r.stderr
-    assert "usage:" in r.stdout
+    assert r.stdout.startswith(f"usage: {' '.join(argv)}"), r.stdout[:200]
 
 
-@pytest.mark.parametrize("airframe", ["paper.toml", "paper_x.toml"])
+@pytest.mark.parametrize("argv", [["failsafe"], ["sitl"], [sys.executable, "-m", "failsafe"], [sys.executable, "-m", "sitl"]],
+                         ids=["failsafe", "sitl", "python -m failsafe", "python -m sitl"])  # fmt: skip
+def test_version(argv):
+    cmd = [str(BIN / argv[0])] if len(argv) == 1 else argv
+    r = run(*cmd, "--version", timeout=60)
+    name = "sitl" if argv[-1] == "sitl" else "failsafe"
+    assert r.returncode == 0 and r.stdout == f"{name} {__version__}\n", (r.stdout, r.stderr)
+
+
+@pytest.mark.parametrize("airframe", ["failsafe/data/airframes/paper.toml", "failsafe/data/airframes/paper_x.toml",
+                                      "failsafe:airframes/paper_x.toml"])  # fmt: skip
 def test_failsafe_airframe(airframe):
-    r = run(str(BIN / "failsafe"), "airframe", f"failsafe/data/airframes/{airframe}")
+    r = run(str(BIN / "failsafe"), "airframe", airframe)
     assert r.returncode == 0, r.stderr
     assert "birotor thrust-to-weight 1.214" in r.stdout
     assert "steady birotor spin" in r.stdout
@@ -94,7 +129,7 @@ def test_failsafe_design(args):
 
 def test_sitl_scenario_offline_with_every_documented_flag(tmp_path):
     r = run(
-        str(BIN / "sitl"), "scenario", "sitl/data/scenarios/case_a.toml", "--offline",
+        str(BIN / "sitl"), "scenario", "sitl:scenarios/case_a.toml", "--offline",
         "--controller", "paper_pid", "--gyroscopics", "paper", "--seed", "0",
         "--report", str(tmp_path / "case_a.json"), "--plots", str(tmp_path / "case_a"),
     )  # fmt: skip
@@ -105,14 +140,24 @@ def test_sitl_scenario_offline_with_every_documented_flag(tmp_path):
     assert list((tmp_path / "case_a").glob("*.png"))
 
 
-def test_sitl_table_rewrites_the_readme_block(tmp_path):
+@pytest.mark.parametrize("scenario", ["case_a", "hover_failure_x", "moving_failure"])
+def test_sitl_scenario_offline_lands_a_shipped_case(scenario, tmp_path):
+    """`sitl scenario sitl:scenarios/NAME.toml --offline` for shipped scenarios: the paper's case A, the demo's
+    flight and the failure in motion (about a second each)."""
+    r = run(str(BIN / "sitl"), "scenario", f"sitl:scenarios/{scenario}.toml", "--offline", "--report", str(tmp_path / "r.json"))
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert json.loads((tmp_path / "r.json").read_text())["outcome"] == "landed"
+
+
+def test_sitl_table_rewrites_the_results_block(tmp_path):
     scen = tmp_path / "scenarios"
     scen.mkdir()
     for name in ("case_a.toml", "hover_transient.toml"):
         text = (SITL_DATA / "scenarios" / name).read_text()
         (scen / name).write_text(text)
-    readme = tmp_path / "README.md"
-    shutil.copy(ROOT / "README.md", readme)
+    assert "<!-- comparison-table:begin" in RESULTS.read_text()
+    readme = tmp_path / "results.md"
+    shutil.copy(RESULTS, readme)
     r = run(str(BIN / "sitl"), "table", "--scenarios", str(scen), "--readme", str(readme))
     assert r.returncode == 0, r.stdout + r.stderr
     block = readme.read_text().split("<!-- comparison-table:begin")[1].split("<!-- comparison-table:end")[0]
@@ -133,9 +178,10 @@ def test_sitl_min_altitude(tmp_path):
 
 
 @pytest.mark.slow
-def test_sitl_envelope_rewrites_the_readme_block(tmp_path):
-    readme = tmp_path / "README.md"
-    shutil.copy(ROOT / "README.md", readme)
+def test_sitl_envelope_rewrites_the_results_block(tmp_path):
+    assert "<!-- envelope-table:begin" in RESULTS.read_text()
+    readme = tmp_path / "results.md"
+    shutil.copy(RESULTS, readme)
     r = run(str(BIN / "sitl"), "envelope", "--resolution-ms", "25", "--readme", str(readme), timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     block = readme.read_text().split("<!-- envelope-table:begin")[1].split("<!-- envelope-table:end")[0]
@@ -159,11 +205,9 @@ def test_make_demo_command_lands(tmp_path):
 
 
 def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_name():
-    """README, "PX4 v1.16": `bench/px4_failsafe.py --motors 1,2,3,4 --repeat 5` (the flights need the PX4 SITL and
-    run outside the suite): the script imports and parses as its own process, and a bad motor list is one error."""
-    import sys
-
-    assert "bench/px4_failsafe.py --motors 1,2,3,4 --repeat 5" in README
+    """docs/autopilots.md, "PX4 v1.16": `bench/px4_failsafe.py --motors 1,2,3,4 --repeat 5` (the flights need the PX4
+    SITL and run outside the suite): the script imports and parses as its own process, and a bad motor list is one error."""
+    assert "bench/px4_failsafe.py --motors 1,2,3,4 --repeat 5" in DOCS
     bench = str(ROOT / "bench" / "px4_failsafe.py")
     ok = subprocess.run([sys.executable, bench, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0 and "--engaged-attitude" in ok.stdout and "--param" in ok.stdout, ok.stderr
@@ -172,7 +216,7 @@ def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_
 
 
 def test_sitl_bound_searches_and_reports(tmp_path):
-    """`sitl bound` (README, "How close to the best"): a short search, its JSON and its plot."""
+    """`sitl bound` (docs/results.md, "How close to the best"): a short search, its JSON and its plot."""
     out = tmp_path / "bound.json"
     png = tmp_path / "bound.png"
     r = run(
@@ -208,7 +252,7 @@ def test_sitl_bound_refuses_out_of_range_flags(flags, match):
 
 
 def test_the_install_leaves_the_mavlink_dialect_compiled():
-    """`make` byte-compiles the editable install (README, "On a companion computer"): without
+    """`make` byte-compiles the editable install (docs/operator.md, "Installing"): without
     the bytecode every daemon restart compiles the 1.8 MB dialect again before it can fly."""
     import importlib.util
 
@@ -223,11 +267,9 @@ def test_the_install_leaves_the_mavlink_dialect_compiled():
 
 @pytest.mark.slow
 def test_bench_resilience_flies_one_lossy_landing_as_a_fresh_process(tmp_path):
-    """README, "Lossy links": `bench/resilience.py` runs the issue-11 cases; one 20 % loss run here, in
+    """docs/results.md, "Lossy links": `bench/resilience.py` runs the issue-11 cases; one 20 % loss run here, in
     real time with the real processes and the relay (about 30 s), and an unknown case refused."""
-    import sys
-
-    assert "bench/resilience.py" in README
+    assert "bench/resilience.py" in DOCS
     bench = str(ROOT / "bench" / "resilience.py")
     bad = subprocess.run([sys.executable, bench, "jitter"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "invalid choice: 'jitter'" in bad.stderr, bad.stderr
@@ -238,3 +280,134 @@ def test_bench_resilience_flies_one_lossy_landing_as_a_fresh_process(tmp_path):
     assert "20% loss both ways: landed 1 of 1" in r.stdout, r.stdout
     row = json.loads(rec.read_text().splitlines()[0])
     assert row["outcome"] == "landed" and row["override_in_effect_ms"] <= 60.0, row
+
+
+def _daemon_starts_and_stops(argv, cwd, timeout=60):
+    """`failsafe run ...` as its own process: it logs `started`, then SIGTERM stops it with exit 0."""
+    p = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + timeout
+        lines = []
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if " started " in line:
+                break
+        p.send_signal(signal.SIGTERM)
+        _, rest = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    log = "".join(lines) + rest
+    assert p.returncode == 0, log
+    (started,) = [ln for ln in lines if " started " in ln]
+    return started, log
+
+
+@pytest.mark.parametrize(("config", "autopilot"), [("failsafe.toml", "auto"), ("failsafe_ardupilot.toml", "ardupilot"),
+                                                   ("failsafe_px4_dds.toml", "px4-dds")])  # fmt: skip
+def test_failsafe_init_writes_editable_copies_that_check_and_run(config, autopilot, tmp_path):
+    """The operator's quick start (README, "On a real vehicle"): `failsafe init DIR`, then `failsafe airframe` and
+    `failsafe design` on the copied airframe, then `failsafe run --config DIR/<config>`, which reads the copies
+    (paths relative to the config file) and writes its flight log under the working directory."""
+    etc = tmp_path / "etc" / "failsafe"
+    r = run(str(BIN / "failsafe"), "init", str(etc))
+    assert r.returncode == 0, r.stderr
+    for f in ("failsafe.toml", "failsafe_ardupilot.toml", "failsafe_px4_dds.toml", "flyability.toml", "failsafe.service",
+              "airframes/paper_x.toml", "airframes/paper.toml", "controllers/reduced_attitude.toml",
+              "ardupilot/birotor_failsafe.lua", "ardupilot/birotor_failsafe.md"):  # fmt: skip
+        assert (etc / f).is_file(), f
+    again = run(str(BIN / "failsafe"), "init", str(etc))
+    assert again.returncode == 2 and "exist already" in again.stderr and "--force" in again.stderr, again.stderr
+    # the copy is the operator's: rename the airframe and the daemon flies that one
+    frame = etc / "airframes" / "paper_x.toml"
+    frame.write_text(frame.read_text().replace('name = "paper_x"', 'name = "my_quad"', 1))
+    r = run(str(BIN / "failsafe"), "airframe", str(frame))
+    assert r.returncode == 0 and "airframe my_quad" in r.stdout, r.stdout + r.stderr
+    r = run(str(BIN / "failsafe"), "design", "--airframe", str(frame))
+    assert r.returncode == 0 and "stable over thrust 0.8-1.2 and mass +-10%: yes" in r.stdout, r.stdout + r.stderr
+    work = tmp_path / "work"
+    work.mkdir()
+    started, _ = _daemon_starts_and_stops(
+        [str(BIN / "failsafe"), "run", "--config", str(etc / config), "--connect", f"udpin://127.0.0.1:{free_udp_port()}"], work
+    )
+    assert f"version={__version__}" in started and f"autopilot={autopilot}" in started and "airframe=my_quad" in started, started
+    assert f"tlog={work / 'out' / 'logs'}" in started, started  # log.tlog_dir: relative to the working directory
+    assert list((work / "out" / "logs").glob("failsafe-*.tlog"))
+
+
+def test_failsafe_run_px4_dds_with_its_documented_flags(tmp_path):
+    """docs/autopilots.md: `failsafe run --config failsafe:failsafe_px4_dds.toml [--connect ...] [--system-id N]
+    [--dds-domain N] [--dds-namespace px4_N]` from the shipped file: the DDS transport opens, the daemon stops cleanly."""
+    started, log = _daemon_starts_and_stops(
+        [str(BIN / "failsafe"), "run", "--config", "failsafe:failsafe_px4_dds.toml", "--connect", f"udpin://127.0.0.1:{free_udp_port()}",
+         "--system-id", "2", "--dds-domain", "7", "--dds-namespace", "px4_1"], tmp_path,
+    )  # fmt: skip
+    assert "autopilot=px4-dds" in started, started
+    assert "Traceback" not in log, log
+
+
+def _free_px4_instance() -> int:
+    for n in range(20, 100):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", 4560 + n))
+            except OSError:
+                continue
+            return n
+    pytest.skip("no free PX4 simulator port in 4580-4659")
+
+
+def test_sitl_px4_sim_serves_its_control_port_with_its_documented_flags(tmp_path):
+    """docs/autopilots.md: `sitl px4-sim [--instance N] [--control 127.0.0.1:PORT] [--fail-motor N] [--fail-at N@SIM_S]
+    [--seed N]` without PX4: it listens for PX4, answers its control port with the motor failed, stops on SIGTERM."""
+    n, ctrl = _free_px4_instance(), free_udp_port()
+    p = subprocess.Popen(
+        [str(BIN / "sitl"), "px4-sim", "--instance", str(n), "--control", f"127.0.0.1:{ctrl}", "--fail-motor", "2",
+         "--fail-at", "3@5", "--seed", "7", "--report", str(tmp_path / "px4sim.json")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        ready = ""
+        while "ready:" not in ready:
+            ready = p.stderr.readline()
+            assert ready, p.communicate(timeout=10)
+        assert f"tcp 127.0.0.1:{4560 + n}; control 127.0.0.1:{ctrl}" in ready, ready
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(5)
+            s.sendto(json.dumps({"cmd": "status"}).encode(), ("127.0.0.1", ctrl))
+            status = json.loads(s.recv(65535))
+        assert status["failed_motors"] == [2] and status["sim_time_s"] == 0.0, status
+        p.send_signal(signal.SIGTERM)
+        p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0
+    assert json.loads((tmp_path / "px4sim.json").read_text())["failed_motors"] == [2]
+
+
+@pytest.mark.parametrize(
+    ("target", "recipe"),
+    [
+        ("check", [".venv/bin/ruff check .", ".venv/bin/ruff format --check .", ".venv/bin/lint-imports",
+                   '.venv/bin/python -m pytest -m "not slow" -q']),
+        ("test", [".venv/bin/ruff check .", ".venv/bin/ruff format --check .", ".venv/bin/lint-imports", ".venv/bin/python -m pytest"]),
+        ("demo", [".venv/bin/sitl scenario sitl:scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo"]),
+        ("demo-ardupilot", [".venv/bin/sitl ardupilot-fly --speedup 4 --work-dir out/ardupilot/run --report out/ardupilot/healthy.json"]),
+        ("demo-ardupilot-failsafe", [".venv/bin/sitl ardupilot-failsafe --work-dir out/ardupilot/failsafe --report out/ardupilot/failsafe.json"]),
+    ],
+)  # fmt: skip
+def test_make_targets_run_what_the_docs_say(target, recipe):
+    """`make check`, `make test` and the lint they start cannot run inside the suite they run (CI runs `make test`);
+    `make demo` runs its command in test_make_demo_command_lands and the firmware demos need the firmware.  A dry
+    run (`make -n`, its own process) holds each recipe to what the docs say it runs."""
+    r = subprocess.run(["make", "-n", target], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    lines = [ln.strip() for ln in r.stdout.splitlines()]
+    tail = lines[-len(recipe) :]  # after the venv's set-up, when pyproject.toml is newer than the stamp
+    assert tail == recipe, r.stdout
