@@ -80,7 +80,8 @@ def commands_in(path: Path) -> list[Command]:
             if not text or text.startswith("#"):
                 continue
             if lang in SHELL_LANGS or text.startswith(PREFIXES):
-                out.append(Command(str(path.relative_to(ROOT)), first, text, normalise(text)))
+                doc = str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+                out.append(Command(doc, first, text, normalise(text)))
     return out
 
 
@@ -231,6 +232,25 @@ def matches(c: Command) -> list[Entry]:
 
 def allowed(c: Command) -> str | None:
     return next((why for prefix, why in ALLOWED.items() if starts(c.norm, prefix) or c.norm.startswith(prefix)), None)
+
+
+def test_the_scan_joins_continuations_drops_comments_and_reads_every_shell_line(tmp_path):
+    doc = tmp_path / "x.md"
+    doc.write_text(
+        "text `sitl run` inline is not a command\n\n"
+        "```sh\n# a comment\n.venv/bin/sitl scenario sitl:scenarios/case_a.toml \\\n    --offline   # trailing\n"
+        "sudo reboot\n```\n\n```toml\nkey = 1\nfailsafe run --lockstep\n```\n"
+    )
+    got = [(c.line, c.text, c.norm) for c in commands_in(doc)]
+    assert got == [
+        (5, ".venv/bin/sitl scenario sitl:scenarios/case_a.toml --offline", "sitl scenario sitl:scenarios/case_a.toml --offline"),
+        (7, "sudo reboot", "sudo reboot"),
+        (12, "failsafe run --lockstep", "failsafe run --lockstep"),
+    ], got
+    offline, sudo, run = commands_in(doc)
+    assert [e.tests for e in matches(offline)] == [REGISTRY[[e.prefix for e in REGISTRY].index("sitl scenario")].tests]
+    assert not matches(sudo) and allowed(sudo) is None  # an unknown command: the registry test names it
+    assert matches(run) and allowed(run) is None
 
 
 def test_the_docs_show_commands():
