@@ -494,11 +494,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="run every scenario with every controller and gyroscopics convention; print (and write) the comparison table",
     )
     sp.add_argument("--scenarios", default="sitl:scenarios", help="folder of scenario files (default: the shipped %(default)s)")
-    sp.add_argument("--readme", help="rewrite the table block in this file (e.g. README.md)")
+    sp.add_argument("--readme", help="rewrite the table block in this file (e.g. docs/results.md)")
     sp.add_argument("--loopback", action="store_true", help="also fly each scenario's [loopback] section with the real processes")
     sp.set_defaults(func=cmd_table)
     sp = sub.add_parser("envelope", help="bisect the largest motor lag and reaction delay the failure transient survives")
-    sp.add_argument("--readme", help="rewrite the envelope block in this file (e.g. README.md)")
+    sp.add_argument("--readme", help="rewrite the envelope block in this file (e.g. docs/results.md)")
     sp.add_argument("--resolution-ms", type=float, default=5.0, help="grid step in ms; default 5")
     sp.set_defaults(func=cmd_envelope)
     sp = sub.add_parser("bound", help="search (CMA-ES) the least altitude any torque sequence loses in the failure transient")
@@ -519,11 +519,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--json", help="write the result (both flights' figures and the best corrections) here")
     sp.add_argument("--plot", help="write the sink and tilt of both flights as a PNG here")
     sp.set_defaults(func=cmd_bound)
-    sp = sub.add_parser("montecarlo", help="survival over drawn failure cases, offline (README, 'Monte Carlo survival')")
+    sp = sub.add_parser("montecarlo", help="survival over drawn failure cases, offline (docs/sitl.md, 'Monte Carlo survival')")
     sp.add_argument("--runs", type=int, required=True, help="number of runs")
     sp.add_argument("--seed", type=int, default=0, help="campaign seed; run i draws from SeedSequence(seed, spawn_key=(i,))")
     sp.add_argument("--jobs", type=int, help="local worker processes (default: one per core; 1: in this process)")
-    sp.add_argument("--dask", metavar="ADDRESS", help="send the runs to this Dask scheduler (pip install '.[dask]')")
+    sp.add_argument(
+        "--dask", metavar="ADDRESS", help="send the runs to this Dask scheduler (pip install 'birotor-failsafe[sitl,dask]')"
+    )
     sp.add_argument("--report", required=True, help="JSON report; failed cases go to REPORT_failed/ beside it")
     sp.add_argument("--plots", help="folder for the PNG plots")
     sp.add_argument(

@@ -187,9 +187,13 @@ def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuse
     said = _gcs_texts(v.received, DAEMON_COMPONENT)
     assert (d.MAV_SEVERITY_ERROR, "Failsafe inoperative: PX4 v1.14.0 (SET_ACTUATOR_CONTROL_TARGET was removed in v1.14) "
             "takes no actuator overrides") in said, said  # fmt: skip
-    assert [t for s, t in said if t.startswith("Failsafe blind: no ESC telemetry")] == [
-        "Failsafe blind: no ESC telemetry for 5 s"
-    ]
+    assert [t for s, t in said if "no ESC telemetry" in t] == ["Failsafe: no ESC telemetry for 5 s, IMU detection only"]
+    assert esc["model_detector"] and "IMU model detector alone" in esc["note"]
+    without = ev.NoEscTelemetry(5.0, False)  # with the model detector off, it is blind
+    assert (
+        without.gcs_text() == (d.MAV_SEVERITY_WARNING, "Failsafe blind: no ESC telemetry for 5 s")
+        and "cannot be detected" in without.note
+    )
     v.send(v.esc_status())
     v.advance(1.0)
     assert v.events("no_esc_telemetry_cleared")

@@ -3,7 +3,7 @@
 PX4 since v1.14 ignores SET_ACTUATOR_CONTROL_TARGET; a companion commands single motors through the
 uXRCE-DDS client: ``OffboardControlMode{direct_actuator}`` and ``ActuatorMotors`` in OFFBOARD.  This
 adapter encodes that output (:class:`~failsafe.adapters.base.DdsMotors`), and the daemon publishes it on its
-DDS transport (:class:`failsafe.daemon.dds.Px4DdsTransport`); everything else stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (README, "PX4 v1.16"):
+DDS transport (:class:`failsafe.daemon.dds.Px4DdsTransport`); everything else stays on the daemon's MAVLink link, as measured against PX4 v1.16.1 (docs/results.md, "PX4 v1.16.1"):
 
 * recognition: HEARTBEAT ``autopilot = MAV_AUTOPILOT_PX4`` cannot tell v1.13 from v1.16, so the adapter
   is chosen with ``link.autopilot = "px4-dds"`` / ``--autopilot px4-dds``; AUTOPILOT_VERSION is checked
@@ -28,7 +28,7 @@ DDS transport (:class:`failsafe.daemon.dds.Px4DdsTransport`); everything else st
   from PX4's own attitude at the engagement (:mod:`failsafe.core.gyro_attitude`), in place of ATTITUDE_QUATERNION's
   quaternion (its rates are kept).  Measured on PX4 v1.16.1: EKF2 under-estimates the tilt by up to 20 deg
   within 8 s of the birotor's spin, and every landing on it crashed on tilt; the integrated gyros stayed
-  within 4.4 deg of the truth (README, "PX4 v1.16").  Before the engagement every ATTITUDE_QUATERNION
+  within 4.4 deg of the truth (docs/results.md, "PX4 v1.16.1").  Before the engagement every ATTITUDE_QUATERNION
   re-seeds the integration; a HIGHRES_IMU gap over ``px4_dds.gyro_max_gap_s`` ends it (PX4's attitude again);
 * releasing: ActuatorMotors stop; the OffboardControlMode heartbeat goes on (PX4 would otherwise refuse
   a later OFFBOARD), so the release also asks PX4 for HOLD (AUTO.LOITER) over MAVLink.

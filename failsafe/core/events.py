@@ -273,11 +273,21 @@ class NoVehicle(Event):
 
 @dataclass(frozen=True)
 class NoEscTelemetry(Event):
+    """No ESC_STATUS or ESC_INFO: only the IMU model detector (when it is on) can tell a lost motor."""
+
     name: ClassVar[str] = "no_esc_telemetry"
     silent_s: float
-    note: str = "no ESC_STATUS or ESC_INFO: motor failures cannot be detected"
+    model_detector: bool
+    note: str = ""
+
+    def __post_init__(self):
+        if not self.note:
+            said = "the IMU model detector alone judges" if self.model_detector else "motor failures cannot be detected"
+            object.__setattr__(self, "note", f"no ESC_STATUS or ESC_INFO: {said}")
 
     def gcs_text(self):
+        if self.model_detector:
+            return SEVERITY_WARNING, f"Failsafe: no ESC telemetry for {self.silent_s:.0f} s, IMU detection only"
         return SEVERITY_WARNING, f"Failsafe blind: no ESC telemetry for {self.silent_s:.0f} s"
 
 

@@ -1,7 +1,7 @@
 """Attitude from the gyros alone, seeded by the autopilot's estimate: the daemon's own attitude
 while it flies the spinning birotor on an autopilot whose estimator loses the tilt in the spin.
 
-Why (measured, README "PX4 v1.16"): in the birotor's 8-9 rad/s spin PX4 v1.16's EKF2 under-estimates
+Why (measured, docs/results.md, "PX4 v1.16.1"): in the birotor's 8-9 rad/s spin PX4 v1.16's EKF2 under-estimates
 the tilt by up to 20 deg within 8 s, while the gyro rates it reports (HIGHRES_IMU) match the truth;
 the same HIGHRES_IMU rates integrated from EKF2's attitude at the failure stay within 4.4 deg of the
 truth's body z for the whole landing.  The spin also makes pure integration forgiving: a gyro bias

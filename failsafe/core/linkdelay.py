@@ -6,7 +6,7 @@ monotonic time) and the vehicle echoes ``ts1`` in its reply, as PX4, ArduPilot a
 do.  Half the round trip is the one-way link delay; the loop delay is that plus the age of a
 sample when it is sent and the autopilot's output period (both configured: the link cannot
 see them).  When the measured loop delay, to the nearest 10 ms, stays above the one designed
-for, the daemon designs its controllers again for it before any failure (README).
+for, the daemon designs its controllers again for it before any failure (docs/operator.md, "Engagement and the landing").
 """
 
 from __future__ import annotations

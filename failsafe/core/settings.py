@@ -131,7 +131,7 @@ class ControlSettings:
     safe_descent_thrust_fraction: float = spec(gt=0.5, lt=1.0)
     # the loop's delay the controller is designed for: estimator + downlink age of a sample,
     # uplink, the autopilot's output period and the ESC; it must be right within ~20 ms either
-    # way (README, the reduced-attitude design)
+    # way (docs/results.md, "The controllers")
     loop_delay_s: float = spec(ge=0.0, le=0.2, unit="s", default=0.02)
     # online check of that delay (not in lockstep): TIMESYNC round trips every probe period;
     # the loop needs one-way + sample_age_s + output_period_s (the parts the link cannot see)

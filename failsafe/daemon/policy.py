@@ -304,7 +304,7 @@ class DaemonCore:
         if vehicle_silent_s >= BLIND_AFTER_S:
             self._warn_blind(ev.NoVehicle(round(vehicle_silent_s, 1), self.where), now_s)
         elif esc_silent_s >= BLIND_AFTER_S:
-            self._warn_blind(ev.NoEscTelemetry(round(esc_silent_s, 1)), now_s)
+            self._warn_blind(ev.NoEscTelemetry(round(esc_silent_s, 1), self.s.detection.model.enabled), now_s)
         for name, silent in (("no_vehicle", vehicle_silent_s), ("no_esc_telemetry", esc_silent_s)):
             if silent < BLIND_AFTER_S and self.blind_warned.pop(name, None) is not None:
                 self._log(f"{name}_cleared")

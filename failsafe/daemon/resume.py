@@ -8,15 +8,16 @@ never half of one.  It holds:
 * the phase, the failed motor and the motors that are off;
 * the landing site of the plan (``site_ned_m``), once planned;
 * the vehicle's address (``peer``) and a ready-encoded SET_ACTUATOR_CONTROL_TARGET with
-  the *safe descent* command (both running rotors equal, ``safe_descent_thrust_fraction``
-  of the weight: the daemon's stale-telemetry command) for the failed motor.
+  the *bridge* command for the failed motor: both running rotors equal at
+  ``resume.bridge_thrust_fraction`` of the weight (1.0 shipped: it holds altitude over the
+  restart; the stale-telemetry command, ``safe_descent_thrust_fraction``, descends).
 
 A clean end of the landing (DONE, ABORTED, a handed-back stop) deletes it.  So after a
 crash (``kill -9``, an exception, the watchdog) a state file younger than
 ``max_age_s`` means: the vehicle was being flown by us a moment ago.  The restarted
 daemon then, before it imports anything heavy (pymavlink's dialect, numpy: about
 1 s on a Raspberry Pi class CPU and more on a loaded one), binds its port and streams the
-saved safe-descent frame to the saved address every 10 ms from a thread, so the vehicle's
+saved bridge frame to the saved address every 10 ms from a thread, so the vehicle's
 override timeout (COM_OF_LOSS_T) does not run out while it starts.  The full daemon then
 detects the failure again from telemetry alone (ESC flags, asked for at once), plans from
 the measured state and takes over.
@@ -127,7 +128,7 @@ def process_age_s() -> float | None:
 
 
 class FastPath:
-    """Streams the saved safe-descent frame from ``sock`` until :meth:`stop` (from a thread)."""
+    """Streams the saved bridge frame from ``sock`` until :meth:`stop` (from a thread)."""
 
     def __init__(self, sock: socket.socket, frame: bytes, peer: tuple[str, int], period_s: float = 0.01):
         self.sock, self.frame, self.peer, self.period_s = sock, frame, (str(peer[0]), int(peer[1])), period_s

@@ -9,7 +9,7 @@ engages) offline with physical gyroscopics and the default controller, and scans
   the largest one costs.
 
 Both for a loop with no link delay and for the daemon's default 20 ms loop (a 10 ms old
-sample and a 10 ms output period, designed for as ``control.loop_delay_s``).  The README
+sample and a 10 ms output period, designed for as ``control.loop_delay_s``).  The docs/results.md
 block between the markers is rewritten with ``--readme``.
 """
 

@@ -1,7 +1,7 @@
 """The side-by-side comparison table: every shipped scenario x controller x gyroscopics.
 
-``sitl table`` runs the scenarios and rewrites the block between the markers in the
-README, so the table in the docs is always what the code produces.
+``sitl table`` runs the scenarios and rewrites the block between the markers in
+docs/results.md, so the table in the docs is always what the code produces.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def build_table(scenario_paths: list[Path], progress=print, loopback: bool = Fal
 
 def replace_block(text: str, block: str, begin: str = BEGIN, end: str = END) -> str:
     if begin not in text or end not in text:
-        raise ValueError(f"the README has no table markers ({begin!r} ... {end!r})")
+        raise ValueError(f"the file has no table markers ({begin!r} ... {end!r})")
     head, rest = text.split(begin, 1)
     _, tail = rest.split(end, 1)
     return f"{head}{begin}\n{block}\n{end}{tail}"

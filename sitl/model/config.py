@@ -178,7 +178,7 @@ class StartConfig:
     ``euler_deg[2]``, disarmed.  ``in_air``: armed and holding position at the given
     state, as the paper's case studies start; ``failed_motors`` are already failed (of
     ``failure_kind``, default the vehicle's).  An in-air start with failed motors holds
-    its state frozen until a companion can take over (see the README).
+    its state frozen until a companion can take over (docs/sitl.md, "Clocks and lockstep").
     """
 
     kind: str = spec(choices=("ground", "in_air"))
