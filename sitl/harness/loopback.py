@@ -39,7 +39,6 @@ from sitl.harness.offline import plant_airframe
 from sitl.harness.scenario import Scenario
 
 BIN = Path(sys.executable).parent
-TRUTH_FIELDS = 18  # t_s, pos(3), vel(3), quat(4), omega(3), motor(4)
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_INJECT_FAILURE = 420
 HOLD_LINE = "hold: sim time stopped until MAV_CMD_INJECT_FAILURE"

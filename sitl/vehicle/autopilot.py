@@ -25,7 +25,6 @@ from failsafe.model.airframe import Airframe
 from failsafe.model.rotation import quat_to_rotmat
 from sitl.model.config import AutopilotConfig
 
-MODES = ("hold", "takeoff", "land", "offboard")
 TAKEOFF_ACCEL_M_S2 = 1.0  # acceleration and braking of the takeoff climb setpoint
 
 ACCEPTED = "accepted"
