@@ -33,7 +33,7 @@ import numpy as np
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
 from failsafe.model.resources import data_dir
-from sitl.harness.loopback import free_ports
+from sitl.harness.processes import free_udp_ports  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -110,7 +110,7 @@ class Vehicle:
 
 
 def reaction_latency(trials: int = 200) -> np.ndarray:
-    (port,) = free_ports(1)
+    (port,) = free_udp_ports(1)
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.Popen(
             [str(BIN / "failsafe"), "run", "--config", str(data_dir("failsafe") / "failsafe.toml"), "--connect", f"udpin://127.0.0.1:{port}",
@@ -150,7 +150,7 @@ def reaction_latency(trials: int = 200) -> np.ndarray:
 
 def monitoring_cpu(duration_s: float = 20.0) -> tuple[float, float]:
     """(daemon %, sitl %) of one core while the real SITL streams telemetry in real time."""
-    ob, gcs, dport, gcs_client = free_ports(4)
+    ob, gcs, dport, gcs_client = free_udp_ports(4)
     with tempfile.TemporaryDirectory() as tmp:
         sitl = subprocess.Popen(
             [str(BIN / "sitl"), "run", "--onboard-bind", f"127.0.0.1:{ob}", "--onboard-remote", f"127.0.0.1:{dport}",

@@ -29,6 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sitl.harness.processes import free_udp_ports  # noqa: E402
 from sitl.harness.px4 import (  # noqa: E402
     DDS_DAEMON_CONFIG,
     Px4Error,
@@ -36,7 +37,6 @@ from sitl.harness.px4 import (  # noqa: E402
     add_companion_link,
     find_px4_dir,
     fly_dds_failure,
-    free_udp_port,
     mavsdk_takeoff,
 )
 
@@ -160,7 +160,7 @@ def main() -> int:
             _drone, system = asyncio.run_coroutine_threadsafe(connect(), loop).result(60)
             tel, act = TelemetryAsync(system), ActionAsync(system)
 
-            port = free_udp_port()
+            (port,) = free_udp_ports(1)
             add_companion_link(px4, port)
             px4.sim_request({"cmd": "pace", "realtime": True})
             print(f"PX4 v1.16.1 instance {px4.instance}, params {params or 'PX4_PARAMS'}, config {config.name}, "

@@ -1,4 +1,5 @@
-"""Start the real ``sitl run`` process for tests: free loopback ports, log capture, teardown.
+"""Start the real ``sitl run`` process for tests: log capture, teardown (free loopback ports:
+:func:`sitl.harness.processes.free_udp_ports`).
 
 Nothing here fakes the vehicle: it is the real console entry point in a subprocess,
 talking MAVLink 2 over loopback UDP.
@@ -44,13 +45,6 @@ def ideal_config(tmp_path: Path, *, noise: bool = True) -> Path:
     path = tmp_path / "sitl_ideal.toml"
     path.write_text(tomli_w.dumps(cfg))
     return path
-
-
-def free_udp_port() -> int:
-    """A UDP port that was free a moment ago (for clients such as MAVSDK that bind by number)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class SitlProcess:

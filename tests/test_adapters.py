@@ -22,9 +22,9 @@ from failsafe.mavlink import dialect as d
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram, px4_custom_mode
 from failsafe.mavlink.codec import Codec, Imu, Status, Text
 from failsafe.model.specs import ConfigError
+from sitl.harness.processes import free_udp_ports
 
 from .conftest import FAILSAFE_DATA
-from .sitl_proc import free_udp_port
 from .test_daemon_input import DaemonProcess
 
 SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
@@ -180,7 +180,7 @@ def _vehicle_heartbeats(port: int, autopilot: int, seconds: float, version: int 
     (d.MAV_AUTOPILOT_PX4, "ardupilot", "ardupilot"),
 ])  # fmt: skip
 def test_the_daemon_picks_the_adapter_from_the_first_heartbeat_or_keeps_the_forced_one(tmp_path, autopilot, forced, adapter):
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     daemon = DaemonProcess(port, tmp_path / "d.tlog")
     if forced:
         daemon.cmd += ["--autopilot", forced]
@@ -203,7 +203,7 @@ def test_auto_picks_px4_dds_for_a_px4_of_v1_14_or_later_from_its_autopilot_versi
     """link.autopilot = "auto" with a [px4_dds] table (the PX4-DDS config, --autopilot auto): a PX4 HEARTBEAT
     picks today's MAVLink path, then AUTOPILOT_VERSION v1.16.1 (no SET_ACTUATOR_CONTROL_TARGET since v1.14)
     switches to px4-dds, which asks for EKF2_DELAY_MAX; v1.13.3 stays on the MAVLink path."""
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     daemon = DaemonProcess(port, tmp_path / "d.tlog", config=FAILSAFE_DATA / "failsafe_px4_dds.toml")
     daemon.cmd += ["--autopilot", "auto", "--dds-domain", "231"]  # a domain no PX4 instance of the tests uses
     daemon.start()

@@ -41,9 +41,10 @@ from failsafe.core.settings import load_settings
 from failsafe.daemon.tlog import read_tlog
 from failsafe.mavlink import PX4_AUTO_SUB_MODE, PX4_MAIN_MODE, dialect, new_encoder, new_parser, parse_datagram, px4_custom_mode
 from failsafe.model.airframe import load_airframe
+from sitl.harness.processes import free_udp_ports
 
 from .conftest import FAILSAFE_DATA
-from .sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
+from .sitl_proc import ROOT, MavClient, SitlProcess
 
 d = dialect
 DAEMON_CONFIG = FAILSAFE_DATA / "failsafe.toml"
@@ -302,7 +303,7 @@ def assert_never_engaged(proc: DaemonProcess, vehicle: Vehicle) -> None:
 @pytest.fixture
 def daemon(tmp_path):
     """The real daemon on a free port and a healthy vehicle it has found; both always torn down."""
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     proc = DaemonProcess(port, tmp_path / "x.tlog")
     vehicle = None
     try:
@@ -769,7 +770,7 @@ BAD_CONFIGS = [
 @pytest.mark.parametrize("edit, message", [pytest.param(e, m, id=i) for i, e, m in BAD_CONFIGS])
 def test_bad_config_names_the_field_value_and_range(config_copy, tmp_path, edit, message):
     path = config_copy(edit)
-    r = run_cli("run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{free_udp_port()}", "--log-format", "json",
+    r = run_cli("run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{free_udp_ports(1)[0]}", "--log-format", "json",
                 "--tlog", str(tmp_path / "x.tlog"))  # fmt: skip
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert message in r.stderr, r.stderr
@@ -844,7 +845,7 @@ def test_inject_argument_errors_exit_2_naming_the_value(argv, message):
 
 
 def test_inject_without_a_vehicle_gives_up_after_its_timeout():
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     t0 = time.monotonic()
     r = run_cli("inject", "--motor", "1", "--connect", f"udpin://127.0.0.1:{port}", "--timeout", "1", timeout=30)
     assert r.returncode == 1, (r.returncode, r.stderr)
@@ -855,8 +856,8 @@ def test_inject_without_a_vehicle_gives_up_after_its_timeout():
 @pytest.mark.slow
 @pytest.mark.parametrize("enabled", [False, True], ids=["SYS_FAILURE_EN=0", "SYS_FAILURE_EN=1"])
 def test_inject_against_the_sitl(enabled):
-    gcs = free_udp_port()
-    sitl = SitlProcess(*(["--param", "SYS_FAILURE_EN=1"] if enabled else []), onboard_remote=free_udp_port(), gcs_remote=gcs)
+    gcs, onboard = free_udp_ports(2)
+    sitl = SitlProcess(*(["--param", "SYS_FAILURE_EN=1"] if enabled else []), onboard_remote=onboard, gcs_remote=gcs)
     try:
         sitl.start()
         r = run_cli("inject", "--motor", "1", "--connect", f"udpin://127.0.0.1:{gcs}", "--timeout", "10", timeout=60)

@@ -27,8 +27,9 @@ import tomli_w
 
 from failsafe.core.settings import load_settings
 from failsafe.mavlink import PX4_MAIN_MODE, px4_custom_mode
+from sitl.harness.processes import free_udp_ports
 
-from .sitl_proc import ROOT, free_udp_port
+from .sitl_proc import ROOT
 from .test_daemon_input import DAEMON_CONFIG, DaemonProcess, Vehicle, d
 from .test_daemon_input import daemon as daemon_vehicle  # noqa: F401 - the same fixture: real daemon, found vehicle
 
@@ -91,7 +92,7 @@ class FailedVehicle(Vehicle):
 def test_kill_9_restarted_at_once_streams_within_the_override_timeout(tmp_path):
     """Daemon 1 flies the vehicle and is killed; daemon 2, started at once without --connect,
     streams the saved command within PX4's COM_OF_LOSS_T and then engages from telemetry."""
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     cfg = tomllib.loads(DAEMON_CONFIG.read_text())
     base = DAEMON_CONFIG.parent
     cfg["airframe"] = str(base / cfg["airframe"])

@@ -12,7 +12,7 @@ import tomli_w
 
 from failsafe.mavlink import new_parser, parse_datagram
 from failsafe.mavlink.codec import sign
-from sitl.harness.loopback import free_port
+from sitl.harness.processes import free_udp_ports
 
 from .conftest import FAILSAFE_DATA, ROOT
 
@@ -31,7 +31,7 @@ def signed_daemon(tmp_path):
     cfg["link"]["signing_key_hex"] = KEY.hex()
     path = tmp_path / "failsafe.toml"
     path.write_text(tomli_w.dumps(cfg))
-    port = free_port()
+    (port,) = free_udp_ports(1)
     log = tmp_path / "f.jsonl"
     proc = subprocess.Popen(
         [sys.executable, "-m", "failsafe", "run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{port}",

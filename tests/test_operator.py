@@ -19,7 +19,8 @@ from failsafe.adapters.px4_mavlink import overrides_refused
 from failsafe.daemon.eventlog import gcs_text
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink.codec import statustext_chunks
-from tests.sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
+from sitl.harness.processes import free_udp_ports
+from tests.sitl_proc import ROOT, MavClient, SitlProcess
 from tests.test_daemon_input import DaemonProcess, Vehicle
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
@@ -49,11 +50,11 @@ def flight(tmp_path_factory):
     """One real flight: ``sitl run`` hovering at 10 m and ``failsafe run`` in lockstep; a pymavlink
     GCS on the SITL's GCS port injects motor 2's failure and listens until the failsafe is done."""
     tmp = tmp_path_factory.mktemp("flight")
-    dport = free_udp_port()
+    (dport,) = free_udp_ports(1)
     daemon = DaemonProcess(dport, tmp / "failsafe.tlog")
     daemon.cmd += ["--lockstep", "--name", "hover10_motor2"]
     sitl = SitlProcess("--lockstep", "--start", HOVER, "--param", "SYS_FAILURE_EN=1",
-                       onboard_remote=dport, gcs_remote=free_udp_port())  # fmt: skip
+                       onboard_remote=dport, gcs_remote=free_udp_ports(1)[0])  # fmt: skip
     gcs = MavClient(system_id=255, component_id=190)
     gcs.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # lockstep runs ~10x real time: keep every frame
     seen: list = []
@@ -147,7 +148,7 @@ def test_overrides_refused_by_px4_1_14_and_other_autopilots():
 
 
 def test_daemon_warns_when_no_vehicle_is_heard(tmp_path):
-    daemon = DaemonProcess(free_udp_port(), tmp_path / "f.tlog")
+    daemon = DaemonProcess(free_udp_ports(1)[0], tmp_path / "f.tlog")
     try:
         daemon.start()
         ev = daemon.wait_event("no_vehicle", timeout=15)
@@ -159,7 +160,7 @@ def test_daemon_warns_when_no_vehicle_is_heard(tmp_path):
 def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuses_overrides(tmp_path):
     """A vehicle peer that sends HEARTBEAT and state but no ESC telemetry, and says it is PX4 v1.14:
     the daemon logs both and tells the GCS through the vehicle link."""
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     daemon = DaemonProcess(port, tmp_path / "f.tlog")
     v = Vehicle(port)
     try:
@@ -193,7 +194,7 @@ def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuse
 def daemon_tlog(tmp_path_factory):
     """A .tlog the real daemon wrote while a vehicle peer sent it 0.5 s of hover telemetry."""
     tmp = tmp_path_factory.mktemp("tlog")
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     daemon = DaemonProcess(port, tmp / "failsafe.tlog")
     v = Vehicle(port)
     try:
@@ -327,7 +328,8 @@ def test_failsafe_design_runs_as_a_command():
 @pytest.fixture
 def px4_like(tmp_path):
     """The real ``sitl run`` (lockstep, no companion: as fast as it can) and a pymavlink GCS on its GCS port."""
-    sitl = SitlProcess("--lockstep", onboard_remote=free_udp_port(), gcs_remote=free_udp_port())
+    onboard_port, gcs_port = free_udp_ports(2)
+    sitl = SitlProcess("--lockstep", onboard_remote=onboard_port, gcs_remote=gcs_port)
     gcs = MavClient(system_id=255, component_id=190)
     try:
         sitl.start()
@@ -445,8 +447,8 @@ def test_mavsdk_gets_value_out_of_range_for_a_refused_param():
         finally:
             drone.destroy()
 
-    gcs_port = free_udp_port()
-    with SitlProcess("--speed", "1", onboard_remote=free_udp_port(), gcs_remote=gcs_port):
+    onboard_port, gcs_port = free_udp_ports(2)
+    with SitlProcess("--speed", "1", onboard_remote=onboard_port, gcs_remote=gcs_port):
         text, took_s = asyncio.run(go(gcs_port))
     assert text.startswith("VALUE_OUT_OF_RANGE") and took_s < 1.0, (text, took_s)
 
@@ -477,7 +479,7 @@ def test_ctrl_c_in_sitl_run_is_one_line_and_exit_130(delay_s):
 
 
 def test_failsafe_run_logs_sigint_as_sigint_and_exits_130(tmp_path):
-    daemon = DaemonProcess(free_udp_port(), tmp_path / "f.tlog")
+    daemon = DaemonProcess(free_udp_ports(1)[0], tmp_path / "f.tlog")
     try:
         daemon.start()
         daemon.proc.send_signal(signal.SIGINT)

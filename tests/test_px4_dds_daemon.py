@@ -12,7 +12,8 @@ import json
 
 import pytest
 
-from sitl.harness.px4 import Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, free_udp_port, mavsdk_takeoff
+from sitl.harness.processes import free_udp_ports
+from sitl.harness.px4 import Px4Sitl, add_companion_link, find_px4_dir, fly_dds_failure, mavsdk_takeoff
 
 PX4_DIR = find_px4_dir()
 if PX4_DIR is None:
@@ -35,7 +36,7 @@ def px4():
 @pytest.fixture(scope="module")
 def companion_port(px4):
     """The daemon's own PX4 MAVLink instance (as TELEM2 on a vehicle), and the simulator in real time (the daemon is)."""
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     add_companion_link(px4, port)
     px4.sim_request({"cmd": "pace", "realtime": True})
     return port

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from failsafe.mavlink import dialect
+from sitl.harness.processes import free_udp_ports
 from sitl.model.config import load_sitl_config
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
-from .sitl_proc import SITL_CONFIG, MavClient, SitlProcess, free_udp_port
+from .sitl_proc import SITL_CONFIG, MavClient, SitlProcess
 
 d = dialect
 pytestmark = pytest.mark.slow
@@ -34,6 +35,7 @@ def deterministic(report: dict) -> dict:
 
 
 def run_free(config, report, seed):
+    onboard_port, gcs_port = free_udp_ports(2)
     sitl = SitlProcess(
         "--lockstep",
         "--start",
@@ -45,8 +47,8 @@ def run_free(config, report, seed):
         "--report",
         str(report),
         config=config,
-        onboard_remote=free_udp_port(),
-        gcs_remote=free_udp_port(),
+        onboard_remote=onboard_port,
+        gcs_remote=gcs_port,
     )
     try:
         sitl.start()
@@ -155,7 +157,7 @@ def run_with_companion(tmp_path, name, seed=3):
         "--truth-log",
         str(tmp_path / f"{name}.npy"),
         onboard_remote=comp.port,
-        gcs_remote=free_udp_port(),
+        gcs_remote=free_udp_ports(1)[0],
         config=instant_motor_config(tmp_path),
     )
     try:
@@ -224,7 +226,7 @@ def test_silent_companion_times_out_and_is_dropped(tmp_path):
         "--report",
         str(report),
         onboard_remote=comp.port,
-        gcs_remote=free_udp_port(),
+        gcs_remote=free_udp_ports(1)[0],
     )
     try:
         sitl.start()

@@ -20,7 +20,9 @@ from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
 from mavsdk.asyncio.plugins.offboard import ActuatorControl, ActuatorControlGroup, OffboardAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
-from .sitl_proc import SitlProcess, free_udp_port, ideal_config
+from sitl.harness.processes import free_udp_ports
+
+from .sitl_proc import SitlProcess, ideal_config
 
 pytestmark = pytest.mark.slow
 log_subscribe(lambda level, msg, file, line: True)  # keep MAVSDK's own log out of the test output
@@ -50,7 +52,7 @@ async def connect(url: str, component: ComponentType):
 
 
 def test_mavsdk_takeoff_hold_then_motor_failure_crashes(tmp_path):
-    gcs_port = free_udp_port()
+    gcs_port, onboard_port = free_udp_ports(2)
     report = tmp_path / "report.json"
     sitl = SitlProcess(
         "--param",
@@ -59,7 +61,7 @@ def test_mavsdk_takeoff_hold_then_motor_failure_crashes(tmp_path):
         "2",
         "--report",
         str(report),
-        onboard_remote=free_udp_port(),
+        onboard_remote=onboard_port,
         gcs_remote=gcs_port,
     )
 
@@ -124,8 +126,8 @@ def test_mavsdk_takeoff_hold_then_motor_failure_crashes(tmp_path):
 
 
 def test_mavsdk_failure_plugin_is_disabled_without_sys_failure_en():
-    gcs_port = free_udp_port()
-    sitl = SitlProcess(onboard_remote=free_udp_port(), gcs_remote=gcs_port)
+    gcs_port, onboard_port = free_udp_ports(2)
+    sitl = SitlProcess(onboard_remote=onboard_port, gcs_remote=gcs_port)
 
     async def scenario():
         drone, system = await connect(f"udpin://127.0.0.1:{gcs_port}", ComponentType.GROUND_STATION)
@@ -158,12 +160,12 @@ def quiet_config(tmp_path):
 
 
 def test_mavsdk_offboard_actuator_control_is_obeyed(tmp_path):
-    onboard_port = free_udp_port()
+    (onboard_port,) = free_udp_ports(1)
     sitl = SitlProcess(
         "--start",
         "sitl/data/starts/hover.toml",
         onboard_remote=onboard_port,
-        gcs_remote=free_udp_port(),
+        gcs_remote=free_udp_ports(1)[0],
         config=quiet_config(tmp_path),
     )
     u = HOVER_FRACTION

@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from failsafe.model.resources import data_file
+from sitl.harness.processes import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 PARM = data_file("sitl", "ardupilot", "birotor_quad.parm")
@@ -97,12 +98,6 @@ def free_instance(lo: int = 1, hi: int = 40) -> int:
     raise ArduPilotError(f"no free JSON port 9002 + 10 N for N in {lo}..{hi - 1}")
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class ArduPilotSitl:
     """``sitl ardupilot-json`` + ``arducopter`` as real processes; :meth:`stop` always leaves none behind."""
 
@@ -128,10 +123,7 @@ class ArduPilotSitl:
         self.scripts = tuple(Path(s) for s in scripts)
         self.backend_args = tuple(backend_args)
         self.home = home
-        self.gcs_port = _free_udp_port()
-        self.companion_port = _free_udp_port()
-        self.spare_port = _free_udp_port()
-        self.control_port = _free_udp_port()
+        self.gcs_port, self.companion_port, self.spare_port, self.control_port = free_udp_ports(4)
         self.backend: subprocess.Popen | None = None
         self.autopilot: subprocess.Popen | None = None
         self._ctrl: socket.socket | None = None

@@ -19,7 +19,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -36,6 +35,7 @@ from failsafe.model.resources import data_file
 from failsafe.tools.logs import IDX, ctrl_rows
 from sitl.harness.metrics import tracking_metrics
 from sitl.harness.offline import plant_airframe
+from sitl.harness.processes import free_udp_ports
 from sitl.harness.scenario import Scenario
 
 BIN = Path(sys.executable).parent
@@ -51,23 +51,6 @@ SCENARIO_OWNED_SITL_KEYS = ("seed", "vehicle.airframe", "vehicle.gyroscopics", "
 
 class LoopbackError(RuntimeError):
     """A loopback run could not be carried out (a process failed to start, a timeout...)."""
-
-
-def free_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports that were free a moment ago (all held at once while picking,
-    so that the kernel cannot hand out the same one twice)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def free_port() -> int:
-    return free_ports(1)[0]
 
 
 def _set(d: dict, dotted: str, value) -> None:
@@ -98,7 +81,7 @@ class Ports:
 
     @classmethod
     def fresh(cls, relay: bool = False) -> Ports:
-        p = free_ports(5 if relay else 4)
+        p = free_udp_ports(5 if relay else 4)
         return cls(*p) if relay else cls(*p, relay=0)
 
     @property

@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from failsafe.model.resources import data_file
+from sitl.harness.processes import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -98,12 +99,6 @@ def free_instance(lo: int = 12, hi: int = 40) -> int:
     raise Px4Error(f"no free PX4 instance in {lo}..{hi - 1}")
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Px4Sitl:
     """``sitl px4-sim`` + PX4 (+ the agent) as real processes; :meth:`stop` leaves none behind."""
 
@@ -124,8 +119,8 @@ class Px4Sitl:
         self.agent = agent
         self._own_dir = work_dir is None
         self.work_dir = Path(tempfile.mkdtemp(prefix=f"px4-{self.instance}-")) if work_dir is None else Path(work_dir)
-        self.control_port = free_udp_port()
-        self.agent_port = free_udp_port() if agent else None
+        self.control_port, agent_port = free_udp_ports(2)
+        self.agent_port = agent_port if agent else None
         self.dds_domain = self.instance  # ROS_DOMAIN_ID of PX4's client; the agent follows the client's domain
         # PX4's onboard (API) link listens on 14580+N; it sends to 14540+N (to 14549 for every N > 9, px4-rc.mavlink)
         # until a peer talks to it, then to that peer: so the client sends first (MAVSDK udpout)
@@ -329,7 +324,7 @@ def add_companion_link(px4: Px4Sitl, daemon_port: int, *, rate_bytes_s: int = 40
     """A MAVLink instance of PX4 for the companion (like TELEM2 on a vehicle: ``mavlink start -m onboard``),
     sending to 127.0.0.1:``daemon_port``; returns PX4's local UDP port.  PX4's API link (14580+N) is MAVSDK's,
     and each PX4 link answers only the first peer that talks to it."""
-    local = free_udp_port()
+    (local,) = free_udp_ports(1)
     out = px4.shell("mavlink", "start", "-u", str(local), "-r", str(rate_bytes_s), "-m", "onboard", "-o", str(daemon_port))
     if "ERROR" in out or "rror" in out:
         raise Px4Error(f"mavlink start for the companion failed: {out}")

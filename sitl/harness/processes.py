@@ -1,0 +1,22 @@
+"""Child processes for the harnesses, and the loopback ports they talk on.
+
+- :func:`free_udp_ports`: UDP ports on 127.0.0.1 that were free a moment ago (the one helper
+  every harness, test and bench uses).
+"""
+
+from __future__ import annotations
+
+import socket
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago (all held at once while
+    picking, so that the kernel cannot hand out the same one twice)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
