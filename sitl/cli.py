@@ -501,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
         rp.add_argument(f"--{link}-bind", metavar="HOST:PORT", help=f"{link} link: local address to bind (port 0: any free)")
         rp.add_argument(f"--{link}-remote", metavar="HOST:PORT", help=f"{link} link: where telemetry goes")
     rp.set_defaults(func=cmd_run)
-    from sitl.harness.ardupilot import add_cli as add_ardupilot_cli
+    from sitl.harness.ardupilot_flights import add_cli as add_ardupilot_cli
 
     add_ardupilot_cli(sub)  # ardupilot-json (the JSON physics backend) and ardupilot-fly (the healthy demo)
     from sitl.backends.px4_hil import add_cli as add_px4_cli

@@ -2,7 +2,7 @@
 
 One ArduCopter instance, booted for the module at SIM_SPEEDUP 4 (EKF3 on GPS after ~41 s of
 sim time), then flown at 1 (the daemon and the Lua script run on the wall clock).  Each test is
-one flight (``sitl.harness.ardupilot.fly_failure``): the real ``failsafe run --autopilot ardupilot``
+one flight (``sitl.harness.ardupilot_flights.fly_failure``): the real ``failsafe run --autopilot ardupilot``
 monitors, GUIDED takes off to 5 m, the physics stops a rotor, the daemon detects it from
 ArduPilot's telemetry, engages through birotor_failsafe.lua and lands.  The outcome is the
 physics' touchdown (speed, tilt, position); the latencies come from the physics' JSON packet log.
@@ -16,16 +16,9 @@ import time
 
 import pytest
 
-from sitl.harness.ardupilot import (
-    BUILD_HINT,
-    FAILSAFE_PARAMS,
-    SCRIPT,
-    ArduPilotSitl,
-    Gcs,
-    find_arducopter,
-    fly_failure,
-    wait_ready_to_fly,
-)
+from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotSitl, find_arducopter
+from sitl.harness.ardupilot_flights import FAILSAFE_PARAMS, fly_failure
+from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
 
 BINARY = find_arducopter()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(BINARY is None, reason=BUILD_HINT)]

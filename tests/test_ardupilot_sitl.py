@@ -16,16 +16,9 @@ import time
 
 import pytest
 
-from sitl.harness.ardupilot import (
-    BUILD_HINT,
-    SCRIPT,
-    ArduPilotSitl,
-    Gcs,
-    find_arducopter,
-    fly_healthy,
-    sim_wait,
-    wait_ready_to_fly,
-)
+from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotSitl, find_arducopter
+from sitl.harness.ardupilot_flights import fly_healthy, sim_wait
+from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
 
 BINARY = find_arducopter()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(BINARY is None, reason=BUILD_HINT)]

@@ -1,4 +1,5 @@
-"""Tracking figures of a flight record, shared by the offline and the loopback reports.
+"""Tracking figures of a flight record, shared by the offline and the loopback reports, and
+the landing acceptance of the real-firmware runners (ArduPilot and PX4).
 
 Tracking figures cover the plan up to ``plan_end_s`` (the paper's run); the descent
 onto the ground after it has its own key.  "after 1 s" counts from ``start_s``, the
@@ -12,6 +13,7 @@ import math
 import numpy as np
 
 from failsafe.model.record import FlightRecord
+from failsafe.model.rotation import tilt_deg
 from failsafe.model.units import RAD_S_TO_RPM
 
 NAN = float("nan")
@@ -65,3 +67,38 @@ KEYS = (
     "max_abs_uncontrolled_angle_deg", "steady_yaw_rate_rad_s", "yaw_rate_settling_s", "motor_speed_rpm_min",
     "motor_speed_rpm_max", "max_position_error_descent_m",
 )  # fmt: skip
+
+
+def touchdown_figures(td: dict, site_ned_m, failure_sim_s: float | None) -> dict:
+    """A real-firmware runner's figures of the first touchdown ``td`` after the failure (one of the
+    simulator status's ``touchdowns``), ``site_ned_m`` where the motor failed."""
+    return {
+        "touchdown_speed_m_s": abs(td["vertical_speed_m_s"]),
+        "touchdown_tilt_deg": td["tilt_deg"],
+        "touchdown_outcome": td["outcome"],
+        "touchdown_distance_m": math.dist(td["pos_ned_m"][:2], site_ned_m[:2]),
+        "descent_s": td["t_s"] - (td["t_s"] if failure_sim_s is None else failure_sim_s),
+    }
+
+
+def judge_landing(out: dict, status: dict, touchdowns_before: int, motor: int) -> None:
+    """Complete a runner's figures ``out`` with the vehicle at rest (``status``: the simulator's, after
+    the daemon is done; ``touchdowns_before``: its touchdowns before the failure): the bounces after
+    the first touchdown, the tilt at rest, and the acceptance ``ok``."""
+    out["bounces"] = len(status["touchdowns"][touchdowns_before + 1 :])
+    out["rest_tilt_deg"] = rest_tilt_deg(status)
+    out["ok"] = landing_accepted(out, motor)
+
+
+def landing_accepted(out: dict, motor: int) -> bool:
+    """Issues 9 and 13's landing acceptance: the failed motor named, a touchdown at <= 0.5 m/s,
+    <= 0.5 m from the site and <= 30 deg of tilt, and the vehicle still upright (<= 30 deg) at rest
+    after the daemon is done: a birotor that touches down well and then hops on and flips is a crash
+    (the ArduPilot and the PX4 runners)."""
+    return bool(out["touchdown_speed_m_s"] <= 0.5 and out["touchdown_distance_m"] <= 0.5 and out["touchdown_tilt_deg"] <= 30.0
+                and out["detected_motor"] == motor and out["rest_tilt_deg"] <= 30.0)  # fmt: skip
+
+
+def rest_tilt_deg(status: dict) -> float:
+    """The physics' tilt (deg) from a simulator status (its ``quat_wxyz``)."""
+    return float(tilt_deg(status["quat_wxyz"]))

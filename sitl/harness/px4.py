@@ -19,10 +19,7 @@ both files when it stops.  MAVSDK talks to the onboard MAVLink link of instance 
 from __future__ import annotations
 
 import asyncio
-import json
-import math
 import os
-import re
 import shutil
 import signal
 import socket
@@ -34,9 +31,18 @@ import time
 from pathlib import Path
 
 from failsafe.model.resources import data_file
-from sitl.harness.processes import free_udp_ports
-
-ROOT = Path(__file__).resolve().parents[2]
+from sitl.harness.metrics import judge_landing, touchdown_figures
+from sitl.harness.processes import (
+    ROOT,
+    Child,
+    ControlPort,
+    Daemon,
+    ProcessError,
+    first_free,
+    free_udp_ports,
+    log_tails,
+    port_is_free,
+)
 
 # Our airframe (failsafe/data/airframes/paper_x.toml) for PX4's control allocation and thrust model:
 # arm 0.21 m at 45 deg -> 0.1485 m in x and y; KM = drag/thrust coefficient = 8e-7 / 1.8e-5 = 0.0444 m,
@@ -62,7 +68,7 @@ PX4_PARAMS: dict[str, float] = {
 AIRFRAME_AUTOSTART = 10016  # etc/init.d-posix/airframes/10016_none_iris: simulator_mavlink, quad-X, no model launched
 
 
-class Px4Error(RuntimeError):
+class Px4Error(ProcessError):
     """PX4, the agent or the simulator did not start or answer."""
 
 
@@ -74,29 +80,17 @@ def find_px4_dir() -> Path | None:
     return None
 
 
-def _port_free(kind: int, port: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def _instance_free(n: int) -> bool:
     if Path(f"/tmp/px4_lock-{n}").exists() or Path(f"/tmp/px4-sock-{n}").exists():
         return False
     tcp = (4560 + n,)
     udp = (14540 + n, 14580 + n, 18570 + n, 14280 + n, 13030 + n, 19450 + n)
-    return all(_port_free(socket.SOCK_STREAM, p) for p in tcp) and all(_port_free(socket.SOCK_DGRAM, p) for p in udp)
+    return all(port_is_free(socket.SOCK_STREAM, p) for p in tcp) and all(port_is_free(socket.SOCK_DGRAM, p) for p in udp)
 
 
 def free_instance(lo: int = 12, hi: int = 40) -> int:
     """A PX4 instance number whose lock/socket files and ports are free (14550 = 14540 + 10 is skipped)."""
-    for n in range(lo, hi):
-        if _instance_free(n):
-            return n
-    raise Px4Error(f"no free PX4 instance in {lo}..{hi - 1}")
+    return first_free(lo, hi, _instance_free, "PX4 instance", Px4Error)
 
 
 class Px4Sitl:
@@ -126,31 +120,21 @@ class Px4Sitl:
         # until a peer talks to it, then to that peer: so the client sends first (MAVSDK udpout)
         self.mavlink_local_port = 14580 + self.instance
         self.mavlink_url = f"udpout://127.0.0.1:{self.mavlink_local_port}"
-        self.procs: dict[str, subprocess.Popen] = {}
-        self._logs: dict[str, object] = {}
-        self._ctrl: socket.socket | None = None
-        self._ctrl_lock = threading.Lock()
+        self.procs: dict[str, Child] = {}
+        self.exited = threading.Event()  # set when one of the processes has exited
+        self.control: ControlPort | None = None  # the simulator's control port, once started
 
-    def _spawn(self, name: str, cmd: list[str], env: dict, cwd: Path) -> subprocess.Popen:
-        log = open(self.work_dir / f"{name}.log", "w")  # noqa: SIM115 - closed in stop()
-        self._logs[name] = log
-        p = subprocess.Popen(cmd, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                             start_new_session=True)  # fmt: skip
+    def _spawn(self, name: str, cmd: list[str], env: dict, cwd: Path) -> Child:
+        p = Child(name, cmd, self.work_dir / f"{name}.log", cwd=cwd, env=env, error=Px4Error, on_exit=self.exited.set)
         self.procs[name] = p
         return p
 
     def wait_log(self, name: str, pattern: str, timeout_s: float) -> str:
-        rx = re.compile(pattern)
-        path, proc = self.work_dir / f"{name}.log", self.procs[name]
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            m = rx.search(path.read_text(errors="replace"))
-            if m:
-                return m.group(0)
-            if proc.poll() is not None:
-                raise Px4Error(f"{name} exited with {proc.returncode}: {path.read_text(errors='replace')[-2000:]}")
-            time.sleep(0.05)
-        raise Px4Error(f"no {pattern!r} in {path} within {timeout_s} s:\n{self.logs()}")
+        """The first line of ``name``'s log that matches ``pattern`` (the match), as soon as it is written."""
+        try:
+            return self.procs[name].wait_line(pattern, timeout_s).group(0)
+        except Px4Error as exc:
+            raise Px4Error(f"{exc}\n{self.logs()}") from None
 
     def start(self, timeout_s: float = 60.0) -> Px4Sitl:
         wd = self.work_dir
@@ -163,9 +147,7 @@ class Px4Sitl:
             env, ROOT,
         )  # fmt: skip
         self.wait_log("sim", r"ready: waiting for PX4", 30.0)
-        self._ctrl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._ctrl.bind(("127.0.0.1", 0))
-        self._ctrl.connect(("127.0.0.1", self.control_port))
+        self.control = ControlPort(self.control_port, "simulator", Px4Error)
         if self.agent:
             self._spawn("agent", [str(self.px4_dir / "agent" / "MicroXRCEAgent"), "udp4", "-p", str(self.agent_port)], env, wd)
         penv = dict(env, PX4_SYS_AUTOSTART=str(AIRFRAME_AUTOSTART), PX4_SIMULATOR="mavlink", ROS_DOMAIN_ID=str(self.dds_domain))
@@ -186,7 +168,7 @@ class Px4Sitl:
         return r.stdout + r.stderr
 
     def stop(self) -> None:
-        if self.procs.get("px4") is not None and self.procs["px4"].poll() is None:
+        if self.procs.get("px4") is not None and self.procs["px4"].running():
             try:
                 self.shell("shutdown", timeout_s=5.0)
             except (subprocess.TimeoutExpired, OSError):
@@ -196,31 +178,18 @@ class Px4Sitl:
             if p is None:
                 continue
             try:
-                p.wait(timeout=3.0 if p.poll() is None else 0.1)
+                p.proc.wait(timeout=3.0 if p.running() else 0.1)  # PX4 after its shutdown
             except subprocess.TimeoutExpired:
                 pass
-            for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-                if p.poll() is not None:
-                    break
-                try:
-                    os.killpg(p.pid, sig)
-                except ProcessLookupError:
-                    break
-                try:
-                    p.wait(timeout=wait_s)
-                except subprocess.TimeoutExpired:
-                    pass
+            p.stop(grace_s=5.0)
         for f in (f"/tmp/px4-sock-{self.instance}", f"/tmp/px4_lock-{self.instance}"):
             try:
                 os.unlink(f)
             except FileNotFoundError:
                 pass
-        if self._ctrl is not None:
-            self._ctrl.close()
-            self._ctrl = None
-        for fh in self._logs.values():
-            fh.close()
-        self._logs.clear()
+        if self.control is not None:
+            self.control.close()
+            self.control = None
         if self._own_dir and not os.environ.get("PX4_KEEP_LOGS"):
             shutil.rmtree(self.work_dir, ignore_errors=True)
 
@@ -235,23 +204,12 @@ class Px4Sitl:
         self.stop()
 
     def logs(self, tail: int = 3000) -> str:
-        out = []
-        for name in ("sim", "px4", "agent"):
-            p = self.work_dir / f"{name}.log"
-            if p.exists():
-                out.append(f"--- {name}.log\n{p.read_text(errors='replace')[-tail:]}")
-        return "\n".join(out)
+        return log_tails((self.work_dir / f"{name}.log" for name in ("sim", "px4", "agent")), tail)
 
     def sim_request(self, req: dict, timeout_s: float = 5.0) -> dict:
         """One request on the simulator's control port (status, motor, controls_log, truth_log)."""
-        assert self._ctrl is not None, "start() first"
-        with self._ctrl_lock:
-            self._ctrl.settimeout(timeout_s)
-            self._ctrl.send(json.dumps(req).encode())
-            rep = json.loads(self._ctrl.recv(1 << 20))
-        if "error" in rep:
-            raise Px4Error(f"simulator refused {req}: {rep['error']}")
-        return rep
+        assert self.control is not None, "start() first"
+        return self.control.request(req, timeout_s)
 
 
 # ---- command line --------------------------------------------------------------------------
@@ -269,7 +227,12 @@ def cmd_px4_run(args) -> int:
     work = Path(args.work_dir) if args.work_dir else None
     px = Px4Sitl(px4_dir, instance=args.instance, sim_args=sim_args, agent=args.agent, work_dir=work)
     stop: list[int] = []
-    old = {s: signal.signal(s, lambda signum, _f: stop.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_signal(signum, _frame) -> None:
+        stop.append(signum)
+        px.exited.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         px.start()
         print(
@@ -283,9 +246,8 @@ def cmd_px4_run(args) -> int:
             + f"; logs in {px.work_dir}",
             flush=True,
         )
-        while not stop and all(p.poll() is None for p in px.procs.values()):
-            time.sleep(0.2)
-        dead = [n for n, p in px.procs.items() if p.poll() is not None]
+        px.exited.wait()  # a signal, or one of the processes exited
+        dead = [n for n, p in px.procs.items() if p.ended]
         if dead and not stop:
             print(f"px4-run: {', '.join(dead)} exited; stopping\n{px.logs(1500)}", file=sys.stderr)
             return 1
@@ -333,21 +295,9 @@ def add_companion_link(px4: Px4Sitl, daemon_port: int, *, rate_bytes_s: int = 40
 
 def start_dds_daemon(px4: Px4Sitl, port: int, *, name: str, config: Path = DDS_DAEMON_CONFIG):
     """``failsafe run --autopilot px4-dds`` on ``udpin://127.0.0.1:port``, DDS domain and namespace of this instance."""
-    from sitl.harness.ardupilot import Daemon
-
-    d = Daemon.__new__(Daemon)
-    d.events, d._offset_s, d._cond = [], time.time() - time.monotonic(), threading.Condition()
-    d.tlog = px4.work_dir / f"failsafe-{name}.tlog"
-    d.stderr_path = px4.work_dir / f"failsafe-{name}.log"
-    cmd = [sys.executable, "-m", "failsafe", "run", "--config", str(config), "--connect", f"udpin://127.0.0.1:{port}",
-           "--autopilot", "px4-dds", "--system-id", str(px4.instance + 1), "--dds-domain", str(px4.dds_domain), "--dds-namespace", f"px4_{px4.instance}" if px4.instance else "",
-           "--log-format", "json", "--tlog", str(d.tlog), "--name", name]  # fmt: skip
-    d._log = open(d.stderr_path, "w")  # noqa: SIM115 - closed in Daemon.stop()
-    d.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                              env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)  # fmt: skip
-    d._thread = threading.Thread(target=d._read, daemon=True)
-    d._thread.start()
-    return d
+    args = ["--autopilot", "px4-dds", "--system-id", str(px4.instance + 1), "--dds-domain", str(px4.dds_domain),
+            "--dds-namespace", f"px4_{px4.instance}" if px4.instance else ""]  # fmt: skip
+    return Daemon(port, args, config=config, work_dir=px4.work_dir, name=name, error=Px4Error)
 
 
 async def mavsdk_takeoff(tel, act, alt_m: float, *, arm_attempts: int = 40, health_timeout_s: float = 90.0) -> None:
@@ -406,8 +356,7 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
     if not 1 <= motor <= 4:
         raise Px4Error(f"motor = {motor} out of range (allowed: 1..4)")
     out: dict = {"motor": motor}
-    for m in range(1, 5):
-        px4.sim_request({"cmd": "motor", "motor": m, "failed": False})
+    px4.control.repair_motors()
     daemon = start_dds_daemon(px4, daemon_port, name=name or f"px4dds-motor{motor}", config=config)
     try:
         daemon.wait("vehicle_found", 30.0)
@@ -489,15 +438,11 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         span_s = (birotor[-1][1] - birotor[0][1]) * 1e-6 if len(birotor) > 1 else 0.0
         out["px4_outputs_hz"] = len(birotor) / span_s if span_s > 0 else None
         out["px4_output_changes_hz"] = changes / span_s if span_s > 0 else None
-        out["touchdown_speed_m_s"] = abs(td["vertical_speed_m_s"])
-        out["touchdown_tilt_deg"] = td["tilt_deg"]
-        out["touchdown_outcome"] = td["outcome"]
-        out["touchdown_distance_m"] = math.dist(td["pos_ned_m"][:2], site[:2])
-        out["descent_s"] = td["t_s"] - out["failure_sim_s"]
+        out.update(touchdown_figures(td, site, out["failure_sim_s"]))
         try:
             daemon.wait("done", 15.0)
             out["daemon_done"] = True
-        except Exception:  # noqa: BLE001 - reported, not raised
+        except Px4Error:  # reported, not raised
             out["daemon_done"] = False
         ab = daemon.first("aborted")
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
@@ -505,18 +450,12 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         out["offboard_confirmed"] = None if conf is None else conf[1]
         vc = daemon.first("vehicle_config_warning") or daemon.first("vehicle_config_checked")
         out["vehicle_config"] = None if vc is None else vc[1]  # the daemon's EKF2_DELAY_MAX check
-        from sitl.harness.ardupilot import landing_accepted, rest_tilt_deg
-
         st = _sim_wait(px4, 1.0)  # at rest: the daemon is done, the motors are stopped
-        out["bounces"] = len(st["touchdowns"][n_td + 1 :])
-        out["rest_tilt_deg"] = rest_tilt_deg(st)
-
-        out["ok"] = landing_accepted(out, motor)
+        judge_landing(out, st, n_td, motor)
         log(f"touchdown {out['touchdown_speed_m_s']:.2f} m/s, tilt {out['touchdown_tilt_deg']:.1f} deg, "
             f"{out['touchdown_distance_m']:.2f} m from the site ({td['outcome']}), {out['bounces']} bounces, "
             f"{out['rest_tilt_deg']:.0f} deg at rest; daemon done={out['daemon_done']}")  # fmt: skip
         return out
     finally:
         daemon.stop()
-        for m in range(1, 5):
-            px4.sim_request({"cmd": "motor", "motor": m, "failed": False})
+        px4.control.repair_motors()

@@ -1,0 +1,421 @@
+"""Flights on the real ArduCopter SITL (:mod:`sitl.harness.ardupilot`) and their acceptance.
+
+``sitl ardupilot-fly`` is the healthy demo (:func:`fly_healthy`): EKF/GPS, arm, GUIDED takeoff
+to 5 m, LOITER hold, a GUIDED 10 m move, and the figures from the physics' true state.
+``sitl ardupilot-failsafe`` flies the failsafe daemon against it (:func:`fly_failure`, one
+booted instance for every motor and run: :func:`run_failsafe_campaign`).  The figures come from
+the physics (the backend's status and its JSON packet log), judged by
+:func:`sitl.harness.metrics.landing_accepted`; the autopilot is flown through
+:class:`sitl.harness.ardupilot_gcs.Gcs`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+from failsafe.model.resources import data_file
+from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotError, ArduPilotSitl, find_arducopter
+from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
+from sitl.harness.metrics import judge_landing, touchdown_figures
+from sitl.harness.processes import Daemon
+
+DAEMON_CONFIG = data_file("failsafe", "failsafe_ardupilot.toml")
+FORCE_DISARM = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that disarms in flight
+
+
+def sim_wait(sitl: ArduPilotSitl, seconds: float, *, every_s: float = 0.05, sample=None) -> list[dict]:
+    """Wait ``seconds`` of sim time (the backend's clock), sampling the truth every ``every_s`` wall s."""
+    st = sitl.truth()
+    t_end = st["sim_time_s"] + seconds
+    rows = [st]
+    while st["sim_time_s"] < t_end:
+        time.sleep(every_s)
+        st = sitl.truth()
+        rows.append(st)
+        if sample is not None:
+            sample(st)
+    return rows
+
+
+def rest_down_m(sitl: ArduPilotSitl) -> float:
+    return sitl.truth()["pos_ned_m"][2]
+
+
+def take_off(sitl: ArduPilotSitl, gcs: Gcs, alt_m: float, home_down_m: float) -> float:
+    """GUIDED, arm, MAV_CMD_NAV_TAKEOFF to ``alt_m`` above the rest height ``home_down_m``, and wait
+    (30 s of sim time at most) until the physics is there (within 0.1 m, < 0.2 m/s); the sim time
+    of the takeoff command."""
+    gcs.set_mode("GUIDED")
+    gcs.arm()
+    r = gcs.command(gcs.mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
+    if r != 0:
+        raise ArduPilotError(f"takeoff refused (result {r}); {gcs.texts[-5:]}")
+    t_take = sitl.truth()["sim_time_s"]
+    while True:
+        st = sitl.truth()
+        height = home_down_m - st["pos_ned_m"][2]
+        if abs(height - alt_m) < 0.1 and abs(st["vel_ned_m_s"][2]) < 0.2:
+            return t_take
+        if st["sim_time_s"] - t_take > 30.0:
+            raise ArduPilotError(f"takeoff to {alt_m} m not reached in 30 s sim (height {height:.2f} m)")
+        time.sleep(0.05)
+
+
+def fly_healthy(
+    sitl: ArduPilotSitl, gcs: Gcs, *, alt_m: float = 5.0, hold_s: float = 10.0, move_m: float = 10.0, log=print
+) -> dict:
+    """The healthy acceptance flight; every figure from the physics' true state (the backend's status)."""
+    out: dict = {}
+    home_down = rest_down_m(sitl)
+    out["ready_wall_s"] = wait_ready_to_fly(gcs)
+    log(f"EKF3 uses GPS and pre-arm passes after {out['ready_wall_s']:.1f} s wall (sim {sitl.truth()['sim_time_s']:.1f} s)")
+    t_take = take_off(sitl, gcs, alt_m, home_down)
+
+    def height(st):
+        return home_down - st["pos_ned_m"][2]
+
+    sim_wait(sitl, 3.0)
+    log(f"at {alt_m:g} m after {sitl.truth()['sim_time_s'] - t_take:.1f} s sim; LOITER")
+    gcs.rc_override = [1500, 1500, 1500, 1500, 0, 0, 0, 0]  # mid sticks: LOITER holds
+    time.sleep(0.3)
+    gcs.set_mode("LOITER")
+    sim_wait(sitl, 1.0)
+    rows = sim_wait(sitl, hold_s)
+    hs = [height(s) for s in rows]
+    p0 = rows[0]["pos_ned_m"]
+    out["loiter_height_min_m"], out["loiter_height_max_m"] = min(hs), max(hs)
+    out["loiter_max_height_error_m"] = max(abs(h - alt_m) for h in hs)
+    out["loiter_max_horizontal_drift_m"] = max(math.dist(s["pos_ned_m"][:2], p0[:2]) for s in rows)
+    out["loiter_samples"] = len(rows)
+    log(
+        f"LOITER {hold_s:g} s: height {out['loiter_height_min_m']:.3f}..{out['loiter_height_max_m']:.3f} m "
+        f"(max error {out['loiter_max_height_error_m']:.3f} m), horizontal drift {out['loiter_max_horizontal_drift_m']:.3f} m"
+    )
+    gcs.set_mode("GUIDED")
+    start = sitl.truth()["pos_ned_m"]
+    target = (start[0] + move_m, start[1], -alt_m)
+    gcs.goto_local(*target)
+    t_move = sitl.truth()["sim_time_s"]
+
+    def err(st):
+        p = st["pos_ned_m"]
+        return math.dist((p[0], p[1], height(st)), (target[0], target[1], alt_m))
+
+    while True:
+        st = sitl.truth()
+        if err(st) < 0.5 and math.hypot(*st["vel_ned_m_s"][:2]) < 0.1:
+            break
+        if st["sim_time_s"] - t_move > 30.0:
+            raise ArduPilotError(f"GUIDED move not arrived in 30 s sim (error {err(st):.2f} m)")
+        time.sleep(0.05)
+    out["move_arrival_s"] = st["sim_time_s"] - t_move
+    rows = sim_wait(sitl, 3.0)
+    out["move_final_error_m"] = err(rows[-1])
+    out["move_max_error_after_arrival_m"] = max(err(s) for s in rows)
+    log(
+        f"GUIDED {move_m:g} m move: arrived (< 0.5 m, < 0.1 m/s) after {out['move_arrival_s']:.1f} s sim; "
+        f"error over the next 3 s <= {out['move_max_error_after_arrival_m']:.3f} m"
+    )
+    st = sitl.truth()
+    out["sim_time_s"] = st["sim_time_s"]
+    out["wall_frames_per_s"] = st.get("wall_frames_per_s")
+    out["touchdowns"] = st["touchdowns"]
+    return out
+
+
+# ---- the failsafe daemon against the real ArduCopter ---------------------------------------
+
+
+def start_daemon(sitl: ArduPilotSitl, *, config: Path = DAEMON_CONFIG, name: str = "ardupilot") -> Daemon:
+    """``failsafe run --autopilot ardupilot`` on the companion port (SERIAL1), its logs in the work folder."""
+    return Daemon(sitl.companion_port, ["--autopilot", "ardupilot"], config=config, work_dir=sitl.work_dir, name=name,
+                  error=ArduPilotError)  # fmt: skip
+
+
+def _sim_at(rows: list, mono_ns: int) -> float | None:
+    """The backend's sim time of the last JSON frame received at or before ``mono_ns``."""
+    t = None
+    for m, _f, sim, _p in rows:
+        if m > mono_ns:
+            break
+        t = sim
+    return t
+
+
+def fly_failure(
+    sitl: ArduPilotSitl,
+    gcs: Gcs,
+    motor: int,
+    *,
+    alt_m: float = 5.0,
+    hover_s: float = 3.0,
+    via: str = "backend",
+    config: Path = DAEMON_CONFIG,
+    log=print,
+    name: str | None = None,
+    kill_after_s: float | None = None,
+) -> dict:
+    """One acceptance flight: the daemon (ArduPilot adapter) monitors; GUIDED takeoff to ``alt_m``;
+    ``motor`` fails (``via`` "backend": the physics' side, at a known sim time; "param": ArduPilot's
+    SIM_ENGINE_MUL 0 + SIM_ENGINE_FAIL); the daemon detects it, engages through the Lua script and
+    lands.  Every outcome figure is the physics' own (touchdown speed, tilt, position).
+
+    ``kill_after_s``: SIGKILL the daemon that long (wall) after its detection, mid-landing: the
+    script must release the motors within BRF_TIMEOUT_MS; what ArduPilot then does is reported."""
+    if not 1 <= motor <= 4:
+        raise ArduPilotError(f"motor = {motor} out of range (allowed: 1..4)")
+    if via not in ("backend", "param"):
+        raise ArduPilotError(f"via = {via!r} (allowed: backend, param)")
+    out: dict = {"motor": motor, "via": via}
+    sitl.control.repair_motors()
+    if gcs.armed():
+        gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
+    daemon = start_daemon(sitl, config=config, name=name or f"motor{motor}")
+    try:
+        daemon.wait("vehicle_found", 30.0)
+        home_down = rest_down_m(sitl)
+        n_td = len(sitl.truth()["touchdowns"])
+        take_off(sitl, gcs, alt_m, home_down)
+        sim_wait(sitl, hover_s)
+        st = sitl.truth()
+        site = st["pos_ned_m"]
+        out["failure_height_m"] = home_down - site[2]
+        t_fail_mono = time.monotonic_ns()
+        if via == "backend":
+            out["failure_sim_s"] = sitl.backend_request({"cmd": "motor", "motor": motor, "failed": True})["sim_time_s"]
+        else:
+            gcs.set_param("SIM_ENGINE_MUL", 0)
+            t_fail_mono = time.monotonic_ns()
+            gcs.set_param("SIM_ENGINE_FAIL", 1 << (motor - 1))
+        log(f"motor {motor} failed ({via}) at {out['failure_height_m']:.2f} m")
+        t_det_mono, det = daemon.wait("detected", 10.0)
+        time.sleep(0.6)
+        rows = sitl.backend_request({"cmd": "servo_log", "since_mono_ns": t_fail_mono, "limit": 1500})["rows"]
+        off = daemon.wait("engaging", 2.0)[1]["off_motors"]
+        b_opposite = next(m for m in off if m != det["motor"])  # the daemon's other stopped motor (the failed one's partner)
+        engage = next((row for row in rows if row[0] >= t_det_mono and row[3][b_opposite - 1] < 1100), None)
+        if via == "param":
+            fail_row = next((row for row in rows if row[3][motor - 1] <= 1000), None)
+            out["failure_sim_s"] = None if fail_row is None else fail_row[2]
+        det_sim = _sim_at(rows, t_det_mono)
+        out["detected_motor"] = det["motor"]
+        out["detection_source"] = det.get("source")
+        out["detection_latency_ms"] = (
+            None if det_sim is None or out["failure_sim_s"] is None else (det_sim - out["failure_sim_s"]) * 1e3
+        )
+        out["detection_latency_wall_ms"] = (t_det_mono - t_fail_mono) * 1e-6
+        out["engagement_latency_ms"] = None if engage is None else (engage[0] - t_det_mono) * 1e-6
+        out["engagement_latency_sim_ms"] = None if engage is None or det_sim is None else (engage[2] - det_sim) * 1e3
+        log(f"detected motor {det['motor']} ({det.get('source')}) after {out['detection_latency_ms']} ms sim; "
+            f"first PWM change {out['engagement_latency_ms']} ms after it")  # fmt: skip
+        if kill_after_s is not None:
+            time.sleep(max(0.0, kill_after_s - (time.monotonic_ns() - t_det_mono) * 1e-9))
+            t_kill = time.monotonic_ns()
+            daemon.stop(signal.SIGKILL)
+            out["killed_at_height_m"] = home_down - sitl.truth()["pos_ned_m"][2]
+            time.sleep(0.5)
+            rows = sitl.backend_request({"cmd": "servo_log", "since_mono_ns": t_kill, "limit": 1500})["rows"]
+            # ArduPilot's own mixer never puts a motor at MOT_PWM_MIN in flight (MOT_SPIN_MIN 0.15 -> 1150 us)
+            back = next((row for row in rows if row[3][b_opposite - 1] >= 1100), None)
+            out["release_after_kill_ms"] = None if back is None else (back[0] - t_kill) * 1e-6
+            out["release_after_kill_sim_ms"] = None if back is None else (back[2] - rows[0][2]) * 1e3
+            log(
+                f"daemon killed at {out['killed_at_height_m']:.2f} m; ArduPilot's outputs back after {out['release_after_kill_ms']} ms"
+            )
+            # what ArduPilot does with the vehicle then (its mode is still GUIDED; one rotor is dead)
+            after = sim_wait(sitl, 8.0)
+            tilts = [
+                math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2)))))
+                for q in (r["quat_wxyz"] for r in after)
+            ]
+            out["after_kill_max_tilt_deg"] = max(tilts)
+            out["after_kill_min_height_m"] = min(home_down - r["pos_ned_m"][2] for r in after)
+            out["after_kill_max_yaw_rate_rad_s"] = max(abs(r["omega_frd_rad_s"][2]) for r in after)
+            tds = sitl.truth()["touchdowns"][n_td:]
+            out["after_kill_touchdown"] = tds[0] if tds else None
+            out["script_texts"] = [t for _, t in gcs.texts if t.startswith("BRF: ")][-3:]
+            log(f"after the kill: tilt up to {out['after_kill_max_tilt_deg']:.0f} deg, yaw rate up to "
+                f"{out['after_kill_max_yaw_rate_rad_s']:.1f} rad/s, lowest {out['after_kill_min_height_m']:.2f} m, touchdown {tds[:1]}")  # fmt: skip
+            return out
+        deadline = time.monotonic() + 60.0
+        while len(sitl.truth()["touchdowns"]) <= n_td:
+            if time.monotonic() > deadline:
+                raise ArduPilotError(
+                    f"no touchdown within 60 s of the failure; daemon {[e.get('event') for _, e in daemon.events[-10:]]}"
+                )
+            time.sleep(0.05)
+        td = sitl.truth()["touchdowns"][n_td]
+        out.update(touchdown_figures(td, site, out["failure_sim_s"]))
+        try:
+            daemon.wait("done", 15.0)
+            out["daemon_done"] = True
+        except ArduPilotError:
+            out["daemon_done"] = False
+        texts = [t for _, t in gcs.texts if t.startswith("BRF: ")]
+        out["script_texts"] = texts[-4:]
+        ab = daemon.first("aborted")
+        out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
+        conf = daemon.first("offboard_confirmed")
+        out["engage_confirmed_ms"] = None if conf is None else conf[1].get("engage_time_ms")
+        time.sleep(1.0)  # at rest: the daemon is done, the motors are stopped
+        judge_landing(out, sitl.truth(), n_td, motor)
+        log(f"touchdown {out['touchdown_speed_m_s']:.2f} m/s, tilt {out['touchdown_tilt_deg']:.1f} deg, "
+            f"{out['touchdown_distance_m']:.2f} m from the site ({td['outcome']}); daemon done={out['daemon_done']}")  # fmt: skip
+        return out
+    finally:
+        daemon.stop()
+        sitl.control.repair_motors()
+        if via == "param":
+            gcs.set_param("SIM_ENGINE_FAIL", 0)
+        if gcs.armed():
+            gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+
+
+# ---- command line --------------------------------------------------------------------------
+
+
+def cmd_ardupilot_fly(args) -> int:
+    binary = Path(args.binary) if args.binary else find_arducopter()
+    if binary is None or not binary.is_file():
+        print(f"error: {f'--binary {binary} is not a file; ' if binary else ''}{BUILD_HINT}", file=sys.stderr)
+        return 2
+    if not 0.1 <= args.speedup <= 100:
+        print(f"error: --speedup {args.speedup} out of range (allowed: 0.1..100)", file=sys.stderr)
+        return 2
+    work = Path(args.work_dir) if args.work_dir else None
+    backend_args = ("--airframe", str(Path(args.airframe).resolve())) if args.airframe else ()
+    if args.sitl:
+        backend_args += ("--sitl", str(Path(args.sitl).resolve()))
+    sitl = ArduPilotSitl(binary, work_dir=work, speedup=args.speedup, instance=args.instance, backend_args=backend_args)
+    print(f"work dir {sitl.work_dir}; ArduCopter instance {sitl.instance}, speedup {args.speedup:g}")
+    gcs = None
+    try:
+        sitl.start()
+        gcs = Gcs(sitl.gcs_port)
+        report = fly_healthy(sitl, gcs)
+        gcs.rc_override = None
+        gcs.set_mode("LAND")
+        print("LAND")
+    except ArduPilotError as exc:
+        print(f"error: {exc}\n{sitl.logs()}", file=sys.stderr)
+        return 1
+    finally:
+        if gcs is not None:
+            gcs.close()
+        sitl.stop()
+    ok = report["loiter_max_height_error_m"] <= 0.2 and report["move_max_error_after_arrival_m"] <= 0.5
+    print(json.dumps(report, indent=2))
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+    return 0 if ok else 1
+
+
+FAILSAFE_PARAMS = {
+    "SCR_ENABLE": 1,  # Lua scripting on; birotor_failsafe.lua is in the instance's scripts/
+    "DISARM_DELAY": 0,  # harness: the runner disarms between flights itself
+    "LOG_BACKEND_TYPE": 0,  # harness: no dataflash logs in the work folder
+}
+
+
+def spread(rows: list[dict], keys=("detection_latency_ms", "engagement_latency_ms", "touchdown_speed_m_s", "touchdown_tilt_deg",
+                                    "touchdown_distance_m")) -> dict:  # fmt: skip
+    """min / median / max of each figure over the runs that produced it."""
+    import statistics
+
+    out = {}
+    for k in keys:
+        vals = [r[k] for r in rows if isinstance(r.get(k), (int, float))]
+        if vals:
+            out[k] = {"min": min(vals), "median": statistics.median(vals), "max": max(vals), "n": len(vals)}
+    return out
+
+
+def run_failsafe_campaign(binary: Path, motors: list[int], runs: int, *, via: str = "backend", work_dir: Path | None = None,
+                          boot_speedup: float = 4.0, backend_args: tuple[str, ...] = (), log=print) -> dict:  # fmt: skip
+    """One booted ArduCopter (EKF ready once, at ``boot_speedup``), then every motor ``runs`` times at speedup 1."""
+    sitl = ArduPilotSitl(binary, work_dir=work_dir, speedup=boot_speedup, params=FAILSAFE_PARAMS, scripts=(SCRIPT,),
+                         backend_args=backend_args)  # fmt: skip
+    gcs = None
+    rows: list[dict] = []
+    try:
+        sitl.start()
+        gcs = Gcs(sitl.gcs_port)
+        ready = wait_ready_to_fly(gcs)
+        log(f"ArduCopter ready (EKF3 on GPS) after {ready:.1f} s wall at speedup {boot_speedup:g}")
+        gcs.set_param("SIM_SPEEDUP", 1)  # the daemon and the script run on the wall clock
+        for motor in motors:
+            for k in range(runs):
+                try:
+                    rows.append(fly_failure(sitl, gcs, motor, via=via, log=log, name=f"motor{motor}-run{k + 1}"))
+                except ArduPilotError as exc:
+                    log(f"motor {motor} run {k + 1}: {exc}")
+                    rows.append({"motor": motor, "run": k + 1, "error": str(exc), "ok": False})
+    finally:
+        if gcs is not None:
+            gcs.close()
+        sitl.stop()
+    by_motor = {str(m): spread([r for r in rows if r["motor"] == m]) for m in motors}
+    return {"runs": rows, "spread_by_motor": by_motor, "all_ok": all(r.get("ok") for r in rows)}
+
+
+def cmd_ardupilot_failsafe(args) -> int:
+    binary = Path(args.binary) if args.binary else find_arducopter()
+    if binary is None or not binary.is_file():
+        print(f"error: {f'--binary {binary} is not a file; ' if binary else ''}{BUILD_HINT}", file=sys.stderr)
+        return 2
+    motors = args.motor or [1, 2, 3, 4]
+    bad = [m for m in motors if not 1 <= m <= 4]
+    if bad or not 1 <= args.runs <= 50:
+        print(f"error: --motor {bad} / --runs {args.runs} out of range (allowed: motors 1..4, runs 1..50)", file=sys.stderr)
+        return 2
+    work = Path(args.work_dir) if args.work_dir else None
+    backend_args = ("--sitl", str(Path(args.sitl).resolve())) if args.sitl else ()
+    report = run_failsafe_campaign(binary, motors, args.runs, via=args.via, work_dir=work, backend_args=backend_args)
+    print(json.dumps(report["spread_by_motor"], indent=2))
+    print(f"acceptance (<= 0.5 m/s, <= 0.5 m, <= 30 deg, the right motor): {'all met' if report['all_ok'] else 'NOT all met'}")
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+    return 0 if report["all_ok"] else 1
+
+
+def add_cli(sub) -> None:
+    """``sitl ardupilot-json`` (the physics backend) and ``sitl ardupilot-fly`` (the healthy demo)."""
+    from sitl.backends.ardupilot_json import add_cli as add_json
+
+    add_json(sub)
+    p = sub.add_parser("ardupilot-fly", help="real ArduCopter SITL on our JSON physics: takeoff, LOITER hold, GUIDED move")
+    p.add_argument("--binary", help="arducopter SITL binary (default: $ARDUPILOT_SITL or ../shared/ardupilot/bin/arducopter)")
+    p.add_argument("--speedup", type=float, default=1.0, help="ArduPilot --speedup (sim s per wall s)")
+    p.add_argument("--instance", type=int, help="ArduPilot -I N (default: the first with a free JSON port)")
+    p.add_argument("--work-dir", help="ArduPilot's working directory (default: a new temporary folder)")
+    p.add_argument("--airframe", help="airframe TOML for the physics instead of json_backend.toml's")
+    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of sitl/data/sitl.toml")
+    p.add_argument("--report", help="write the figures (JSON) here")
+    p.set_defaults(func=cmd_ardupilot_fly)
+    p = sub.add_parser(
+        "ardupilot-failsafe",
+        help="real ArduCopter SITL + our daemon (ArduPilot adapter): 5 m hover, a motor fails, the daemon lands it",
+    )
+    p.add_argument("--binary", help="arducopter SITL binary (default: $ARDUPILOT_SITL or ../shared/ardupilot/bin/arducopter)")
+    p.add_argument("--motor", type=int, action="append", help="motor to fail (1-4; repeat for several; default all four)")
+    p.add_argument("--runs", type=int, default=1, help="flights per motor on the one booted instance (the spread)")
+    p.add_argument(
+        "--via",
+        choices=("backend", "param"),
+        default="backend",
+        help="backend: the physics stops the rotor at a known sim time; param: ArduPilot's SIM_ENGINE_MUL/SIM_ENGINE_FAIL",
+    )
+    p.add_argument(
+        "--work-dir", help="ArduPilot's working directory, with the daemon logs and tlogs (default: a temporary folder)"
+    )
+    p.add_argument("--sitl", help="SITL config TOML (noise, wind, gusts) for the physics instead of sitl/data/sitl.toml")
+    p.add_argument("--report", help="write every run and the spread (JSON) here")
+    p.set_defaults(func=cmd_ardupilot_failsafe)
