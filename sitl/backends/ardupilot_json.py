@@ -575,7 +575,9 @@ def cmd_ardupilot_json(args) -> int:
     bind = (args.bind or cfg.link.bind_host, cfg.link.base_port + 10 * args.instance)
     if args.port is not None:
         bind = (bind[0], args.port)
-    control = _host_port(args.control, "--control") if args.control else None
+    from failsafe.mavlink import parse_host_port
+
+    control = parse_host_port(args.control, "--control", allow_zero=True) if args.control else None
     _log(
         f"airframe {af.name}, gyroscopics {sitl.vehicle.gyroscopics}, seed {core.seed}, wind {list(sitl.wind.wind_ned_m_s)} m/s "
         f"gusts {sitl.wind.gust_sd_m_s} m/s, "

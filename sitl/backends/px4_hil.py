@@ -54,7 +54,6 @@ from sitl.backends.ardupilot_json import (
     JsonPhysics,
     PwmConfig,
     ServoMotor,
-    _host_port,
     parse_fail_at,
 )
 from sitl.model import geodesy
@@ -572,7 +571,9 @@ def cmd_px4_sim(args) -> int:
         core.set_failed(m, True)
     fail_at = parse_fail_at(args.fail_at)
     bind = (args.bind or cfg.link.bind_host, cfg.link.base_port + args.instance)
-    control = _host_port(args.control, "--control") if args.control else None
+    from failsafe.mavlink import parse_host_port
+
+    control = parse_host_port(args.control, "--control", allow_zero=True) if args.control else None
     _log(
         f"airframe {af.name}, gyroscopics {sitl.vehicle.gyroscopics}, seed {core.seed}, wind {list(sitl.wind.wind_ned_m_s)} m/s "
         f"gusts {sitl.wind.gust_sd_m_s} m/s, {cfg.rates.sensor_rate_hz} Hz lockstep, outputs 1..4 -> motors 1..4, "
