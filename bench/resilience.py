@@ -90,7 +90,8 @@ def process_run(case: str, after_s: float, seed: int, out: Path) -> dict:
     import subprocess
     from contextlib import ExitStack
 
-    from sitl.harness.loopback import BIN, Ports, Processes, failsafe_config, fly_up, relay_argv, sitl_config
+    from sitl.harness.loopback import BIN, Ports, failsafe_config, fly_up, relay_argv, sitl_config
+    from sitl.harness.processes import Processes
 
     sc = with_link(load_scenario(SCENARIO), LinkSpec(seed=seed))
     lb = sc.loopback

@@ -18,8 +18,9 @@ from datetime import datetime
 import pytest
 
 from failsafe.tools.logs import ctrl_rows
-from sitl.harness.loopback import BIN, EventTail, Ports, Processes, failsafe_config, quiet_mavsdk, run_loopback, sitl_config
+from sitl.harness.loopback import BIN, EventTail, Ports, failsafe_config, quiet_mavsdk, run_loopback, sitl_config
 from sitl.harness.offline import run_offline
+from sitl.harness.processes import Processes
 from sitl.harness.scenario import load_scenario
 
 from .conftest import SITL_DATA

@@ -15,8 +15,8 @@ from sitl.harness.loopback import (
     Ports,
     failsafe_config,
     sitl_config,
-    truth_index,
 )
+from sitl.harness.loopback_report import truth_index
 from sitl.harness.scenario import MismatchSpec, load_scenario
 from sitl.model.config import load_sitl_config
 

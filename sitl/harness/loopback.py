@@ -4,11 +4,12 @@ The harness is the only code that knows both processes.  It writes a SITL config
 a daemon config for the scenario, starts both, flies the vehicle up through MAVSDK
 (ground starts) and injects the failure with `failsafe inject`, or lets the vehicle
 start in the air with the motor already failed.  It waits for the daemon to land,
-then builds the report from three sources: the SITL's truth log and report (ground
-truth, touchdown), the daemon's flight log (plan reference and controller
-internals) and the daemon's event log (detection, first override, plan).  Nothing is
-ever left running: both processes live in their own session and are killed, with
-their process groups, on every exit path.
+then builds the report (:mod:`sitl.harness.loopback_report`) from three sources: the
+SITL's truth log and report (ground truth, touchdown), the daemon's flight log (plan
+reference and controller internals) and the daemon's event log (detection, first
+override, plan).  Nothing is ever left running: both processes live in their own
+session and are killed, with their process groups, on every exit path
+(:class:`sitl.harness.processes.Processes`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
-import math
 import os
 import signal
 import subprocess
@@ -32,10 +32,9 @@ import tomli_w
 
 from failsafe.model.record import FlightRecord
 from failsafe.model.resources import data_file
-from failsafe.tools.logs import IDX, ctrl_rows
-from sitl.harness.metrics import tracking_metrics
+from sitl.harness.loopback_report import build_loopback_report
 from sitl.harness.offline import plant_airframe
-from sitl.harness.processes import free_udp_ports
+from sitl.harness.processes import Processes, free_udp_ports
 from sitl.harness.scenario import Scenario
 
 BIN = Path(sys.executable).parent
@@ -224,37 +223,6 @@ def failsafe_config(sc: Scenario, ports: Ports, out: Path, lockstep: bool) -> Pa
     path = out / "failsafe.toml"
     path.write_text(tomli_w.dumps(cfg))
     return path
-
-
-class Processes:
-    """Child processes in their own sessions; ``close()`` leaves nothing behind."""
-
-    def __init__(self):
-        self.procs: list[tuple[str, subprocess.Popen]] = []
-
-    def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
-        fh = log_path.open("w")
-        p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
-        fh.close()
-        self.procs.append((name, p))
-        return p
-
-    def stop(self, name: str, timeout_s: float = 10.0) -> None:
-        for n, p in self.procs:
-            if n == name and p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait(5)
-
-    def close(self) -> None:
-        for n, _ in reversed(self.procs):
-            try:
-                self.stop(n, 5.0)
-            except ProcessLookupError:
-                pass
 
 
 class EventTail:
@@ -481,6 +449,8 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
         procs.stop("sitl")
         procs.stop("relay")
         tail.poll()
+    if not (out / "sitl.json").exists():
+        raise LoopbackError(f"the SITL wrote no report ({out / 'sitl.json'})")
     report, rec = build_loopback_report(sc, out, tail, finished, time.perf_counter() - wall0)
     if lb.link is not None and (out / "relay.json").exists():
         report["link"] = {"relay": json.loads((out / "relay.json").read_text()), "blackout_s": lb.link.blackout_s}
@@ -492,79 +462,3 @@ def _check_alive(sitl, fs, out: Path) -> None:
         if p.poll() is not None:
             text = (out / log).read_text()[-800:] if (out / log).exists() else ""
             raise LoopbackError(f"{name} exited with status {p.returncode}:\n{text}")
-
-
-def truth_index(t_truth_s: np.ndarray, t_rows_s: np.ndarray, period_s: float) -> np.ndarray:
-    """For each controller row, the index of the truth sample at its time (-1 if none within a
-    quarter period).  The rows carry their time as float32, which past about 16 s cannot hold
-    the microseconds; the nearest sample is unambiguous, the samples being a period apart."""
-    t_truth_s = np.asarray(t_truth_s, float)
-    t_rows_s = np.asarray(t_rows_s, float)
-    if t_truth_s.size == 0:
-        return np.full(t_rows_s.shape, -1, dtype=np.int64)
-    j = np.clip(np.searchsorted(t_truth_s, t_rows_s), 1, max(1, t_truth_s.size - 1))
-    lo = np.maximum(j - 1, 0)
-    hi = np.minimum(j, t_truth_s.size - 1)
-    best = np.where(np.abs(t_truth_s[hi] - t_rows_s) < np.abs(t_truth_s[lo] - t_rows_s), hi, lo)
-    return np.where(np.abs(t_truth_s[best] - t_rows_s) <= 0.25 * period_s, best, -1).astype(np.int64)
-
-
-def build_loopback_report(
-    sc: Scenario, out: Path, tail: EventTail, finished: str, wall_time_s: float
-) -> tuple[dict, FlightRecord]:
-    rep_path = out / "sitl.json"
-    if not rep_path.exists():
-        raise LoopbackError(f"the SITL wrote no report ({rep_path})")
-    srep = json.loads(rep_path.read_text())
-    truth = np.load(out / "truth.npy")
-    rows = np.array(ctrl_rows(out / "failsafe.tlog"))
-    detected, first, planned = tail.first("detected"), tail.first("first_override"), tail.first("planned")
-    end = tail.first("done") or tail.first("aborted")
-    failures = [f for f in srep.get("failures", []) if f.get("kind") != "ok"]
-    t_inject = failures[0]["t_s"] if failures else 0.0
-    rec = FlightRecord(running_motors=(0, 0), controller=sc.controller)
-    if len(rows):
-        rec.running_motors = (int(rows[0][IDX["running_motor_a"]]), int(rows[0][IDX["running_motor_b"]]))
-        match = truth_index(truth[:, 0], rows[:, IDX["time_s"]], sc.control_period_s)
-        for r, i in zip(rows, match):
-            if i < 0:
-                continue
-            rec.append(r[IDX["time_s"]], truth[i, 1:4], (r[IDX["ref_n_m"]], r[IDX["ref_e_m"]], r[IDX["ref_d_m"]]), r[IDX["attitude_error_rad"]],
-                       r[IDX["uncontrolled_angle_rad"]], truth[i, 13], r[IDX["motor1_rad_s"] : IDX["motor4_rad_s"] + 1], bool(r[IDX["saturated"]]))  # fmt: skip
-    a = rec.arrays()
-    t = a["t_s"]
-    plan_t0 = planned["sim_time_s"] if planned else (t[0] if len(t) else 0.0)
-    descent = plan_t0 + (planned["descent_start_s"] if planned else math.inf)
-    tracked = t <= descent
-    touch = [td for td in srep.get("touchdowns", []) if td["t_s"] >= t_inject]
-    td = touch[0] if touch else None
-    outcome = td["outcome"] if td else ("timeout" if finished == "timeout" else "diverged")
-    site = planned["site_ned_m"] if planned else None
-    # sink below the plan, with the plan moved to start at the altitude of the injection
-    # (it starts from the state measured a sample after it, which may already be lower)
-    z_inject = float(np.interp(t_inject, truth[:, 0], truth[:, 3])) if len(truth) else 0.0
-    offset = (planned["start_pos_ned_m"][2] - z_inject) if planned else 0.0
-    sink = a["pos_ned_m"][tracked][:, 2] - a["ref_pos_ned_m"][tracked][:, 2] + offset if len(t) else np.array([])
-    applied = srep.get("offboard", {}).get("first_applied_t_s")
-    report = {
-        "scenario": sc.name,
-        "controller": sc.controller,
-        "gyroscopics": sc.gyroscopics,
-        "mode": "loopback",
-        "outcome": outcome,
-        **tracking_metrics(rec, descent),
-        "touchdown_speed_m_s": td["vertical_speed_m_s"] if td else float("nan"),
-        "touchdown_tilt_deg": td["tilt_deg"] if td else float("nan"),
-        "touchdown_position_error_m": math.dist(td["pos_ned_m"][:2], site[:2]) if td and site else float("nan"),
-        "max_altitude_loss_m": max(0.0, float(np.max(sink))) if sink.size else float("nan"),
-        "detection_latency_ms": (detected["time_s"] - t_inject) * 1e3 if detected else float("nan"),
-        "engage_latency_ms": first["engage_latency_ms"] if first and first.get("engage_latency_ms") is not None else float("nan"),
-        "override_in_effect_ms": (applied - t_inject) * 1e3 if applied is not None else float("nan"),
-        # the daemon's last event, not when the harness stopped the SITL (that depends on the wall clock)
-        "sim_time_s": end["sim_time_s"] if end and end.get("sim_time_s") is not None else srep["sim_time_s"],
-        "wall_time_s": wall_time_s,
-        "seed": sc.seed,
-        "failed_motor": sc.failed_motor,
-        "daemon_result": finished,
-    }
-    return report, rec

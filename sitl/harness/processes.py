@@ -9,6 +9,7 @@ the loopback harness share:
 - :class:`Child`: a process in its own session whose output a reader thread copies, line by
   line, into its log file; :meth:`Child.wait_line` waits for a line as it arrives (no polling
   of the file), :meth:`Child.stop` signals the whole process group, then SIGKILLs it;
+  :class:`Processes`: named children, all stopped on :meth:`Processes.close`;
 - :class:`ControlPort`: JSON requests on a simulator's UDP control port (``--control``);
 - :class:`Daemon`: ``failsafe run`` as a child, with its JSON event log.
 
@@ -81,9 +82,11 @@ def log_tails(paths, tail: int = 3000) -> str:
 class Child:
     """``argv`` in its own session (so :meth:`stop` reaches everything it starts), stdin closed;
     its stdout and stderr (``stderr_only``: stderr alone, stdout discarded) go line by line into
-    ``log_path`` and :attr:`lines`.  ``on_exit()`` is called when its output ends (it exited)."""
+    ``log_path`` and :attr:`lines`.  ``cwd``: the repository (None: this process's); ``env``: this
+    process's environment with PYTHONUNBUFFERED=1 unless given.  ``on_exit()`` is called when its
+    output ends (it exited)."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, *, cwd: Path = ROOT, env: dict | None = None,
+    def __init__(self, name: str, argv: list[str], log_path: Path, *, cwd: Path | None = ROOT, env: dict | None = None,
                  stderr_only: bool = False, error: type[Exception] = ProcessError, on_exit=None):  # fmt: skip
         self.name = name
         self.log_path = Path(log_path)
@@ -175,6 +178,29 @@ class Child:
                 continue
         self._reader.join(timeout=2.0)
         return self.proc.poll()
+
+
+class Processes:
+    """Named child processes (:class:`Child`, in this process's folder and environment), stopped
+    by name; :meth:`close` leaves none of them behind."""
+
+    def __init__(self):
+        self.children: list[Child] = []
+
+    def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
+        child = Child(name, argv, log_path, cwd=None, env=dict(os.environ))
+        self.children.append(child)
+        return child.proc
+
+    def stop(self, name: str, timeout_s: float = 10.0) -> None:
+        """SIGTERM to the processes called ``name``, SIGKILL after ``timeout_s``."""
+        for c in self.children:
+            if c.name == name:
+                c.stop(grace_s=timeout_s)
+
+    def close(self) -> None:
+        for c in reversed(self.children):
+            c.stop(grace_s=5.0)
 
 
 class ControlPort:
