@@ -25,7 +25,7 @@ from sitl.harness.metrics import judge_landing, touchdown_figures
 from sitl.harness.processes import Daemon
 
 DAEMON_CONFIG = data_file("failsafe", "failsafe_ardupilot.toml")
-FORCE_DISARM = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that disarms in flight
+FORCE_DISARM = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces it (a disarm in flight too)
 
 
 def sim_wait(sitl: ArduPilotSitl, seconds: float, *, every_s: float = 0.05, sample=None) -> list[dict]:

@@ -2,9 +2,9 @@
 
 :class:`Gcs` is a ``mavutil.mavlink_connection`` (``udpin``, pymavlink's shipped
 ``ardupilotmega`` dialect, MAVLink 2) as system 255, the one ArduPilot takes RC overrides
-from.  mavutil keeps what the vehicle says: the latest message of each type
-(``conn.messages``), the parameters (``conn.params``), the flight mode and the armed state
-(from the autopilot's own HEARTBEATs only).  What it keeps only the latest of (STATUSTEXT,
+from.  mavutil keeps what the vehicle says: the latest message of each type from its
+system (``conn.messages``), the autopilot's parameters (``conn.params``), the flight mode
+and the armed state (from vehicle HEARTBEATs only, not from a GCS's or the companion's).  What it keeps only the latest of (STATUSTEXT,
 COMMAND_ACK, NAMED_VALUE_FLOAT) a mavutil message hook keeps here in full, each stamped
 with the monotonic time it arrived.
 
@@ -156,7 +156,7 @@ class Gcs:
         self.wait(lambda: self._heartbeats, timeout_s, "the autopilot's HEARTBEAT")
 
     def message(self, mtype: str):
-        """The autopilot's latest message of type ``mtype`` (None before the first)."""
+        """The latest message of type ``mtype`` from the autopilot's system (None before the first)."""
         return self.conn.messages.get(mtype)
 
     def mode(self) -> str:
