@@ -10,22 +10,24 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from failsafe import __version__
 from failsafe.adapters.px4_mavlink import overrides_refused
-from failsafe.daemon.eventlog import gcs_text
+from failsafe.core import events as ev
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink.codec import statustext_chunks
 from sitl.harness.processes import free_udp_ports
 from tests.sitl_proc import ROOT, MavClient, SitlProcess
-from tests.test_daemon_input import DaemonProcess, Vehicle
 
 from .conftest import FAILSAFE_DATA, SITL_DATA
+from .daemon_proc import CoreLink, DaemonProcess, Vehicle
 
-BIN = ROOT / ".venv" / "bin"
+BIN = Path(sys.executable).parent  # the console scripts of the environment running the tests
 HOVER = str(SITL_DATA / "starts" / "hover.toml")
 DAEMON_COMPONENT = 191
 
@@ -98,6 +100,7 @@ def test_gcs_hears_the_failsafe_sequence_for_an_injected_failure(flight):
         "Failsafe touchdown",
         "Failsafe done",
     ]
+    assert texts[0] == f"Failsafe {__version__} monitoring (reduced_attitude)"  # the first says which build guards it
     where = [next((i for i, t in enumerate(texts) if t.startswith(s)), None) for s in steps]
     assert None not in where and where == sorted(where), (texts, [e["event"] for e in daemon.events()], sitl.log_text()[-1500:])
     sev = dict((t, s) for s, t in said)
@@ -128,13 +131,18 @@ def test_failsafe_plot_title_names_flight_controller_airframe_and_outcome(flight
 
 
 def test_gcs_text_covers_every_step_and_names_the_reason():
-    assert gcs_text("detected", {"motor": 3, "kind": "propeller_loss", "source": "rpm_high"}) == (
+    assert ev.Detected(3, "propeller_loss", "rpm_high", 1.0).gcs_text() == (
         d.MAV_SEVERITY_CRITICAL, "Failsafe: motor 3 propeller lost (rpm high)")  # fmt: skip
-    sev, text = gcs_text("aborted", {"reason": "vehicle disarmed during landing"})
+    sev, text = ev.Aborted("vehicle disarmed during landing").gcs_text()
     assert sev == d.MAV_SEVERITY_CRITICAL and text.endswith("vehicle disarmed during landing")
-    assert gcs_text("planned", {"site_ned_m": [1.24, -0.3, 0.0], "duration_s": 9.6})[1] == (
+    assert ev.Planned([1.24, -0.3, 0.0], 9.6, 5.0, 2, [0, 0, -5.0], [0, 0, 0]).gcs_text()[1] == (
         "Failsafe landing at N+1.2 E-0.3 m, ETA 10 s")  # fmt: skip
-    assert gcs_text("first_override", {}) is None
+    assert ev.VehicleFound("127.0.0.1:14580", __version__, "reduced_attitude").gcs_text() == (
+        d.MAV_SEVERITY_INFO, f"Failsafe {__version__} monitoring (reduced_attitude)")  # fmt: skip
+    assert ev.Monitoring("vehicle armed again").gcs_text() is None  # not every event is the GCS's
+    # the core's severities are MAVLink's (the core does not import pymavlink)
+    for name in ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO"):
+        assert getattr(ev, f"SEVERITY_{name}") == getattr(d, f"MAV_SEVERITY_{name}")
     chunks = statustext_chunks("x" * 120, 7)
     assert [(i, s, len(p)) for i, s, p in chunks] == [(7, 0, 50), (7, 1, 50), (7, 2, 20)]
     assert statustext_chunks("y" * 100, 8)[-1] == (8, 2, b"")  # an exact multiple of 50 ends with an empty chunk
@@ -147,7 +155,9 @@ def test_overrides_refused_by_px4_1_14_and_other_autopilots():
     assert "ARDUPILOTMEGA" in overrides_refused(d.MAV_AUTOPILOT_ARDUPILOTMEGA, 4 << 24)
 
 
+@pytest.mark.slow
 def test_daemon_warns_when_no_vehicle_is_heard(tmp_path):
+    """The real process: its blind-warning task runs on its own clock with nothing on the port."""
     daemon = DaemonProcess(free_udp_ports(1)[0], tmp_path / "f.tlog")
     try:
         daemon.start()
@@ -157,36 +167,33 @@ def test_daemon_warns_when_no_vehicle_is_heard(tmp_path):
     assert ev["silent_s"] >= 5.0 and "cannot be protected" in ev["note"] and ev["connect"].startswith("udpin://")
 
 
-def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuses_overrides(tmp_path):
-    """A vehicle peer that sends HEARTBEAT and state but no ESC telemetry, and says it is PX4 v1.14:
-    the daemon logs both and tells the GCS through the vehicle link."""
-    (port,) = free_udp_ports(1)
-    daemon = DaemonProcess(port, tmp_path / "f.tlog")
-    v = Vehicle(port)
-    try:
-        daemon.start()
-        v.status()
-        daemon.wait_event("vehicle_found", timeout=10)
-        v.send(d.MAVLink_autopilot_version_message(0, (1 << 24) | (14 << 16) | 255, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                   0, 0, 0, [0] * 18))  # fmt: skip
-        end = time.monotonic() + 12
-        while time.monotonic() < end and not any("no ESC" in t for _, t in _gcs_texts(v.received, DAEMON_COMPONENT)):
+def test_daemon_warns_on_the_link_without_esc_telemetry_and_on_a_px4_that_refuses_overrides():
+    """A vehicle that sends HEARTBEAT and state but no ESC telemetry, and says it is PX4 v1.14: the daemon's
+    policy logs both and tells the GCS through the vehicle link (each once), and says when ESC telemetry returns."""
+    v = CoreLink()
+    v.status()
+    assert v.events("vehicle_found")
+    v.send(d.MAVLink_autopilot_version_message(0, (1 << 24) | (14 << 16) | 255, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                               0, 0, 0, [0] * 18))  # fmt: skip
+    for k in range(700):  # 7 s of state samples, no ESC_STATUS / ESC_INFO
+        if k % 100 == 0:
             v.status()
-            for _ in range(10):  # state samples, no ESC_STATUS / ESC_INFO
-                v.t_us += 10_000
-                for msg in (v.attitude(), v.position(), v.imu()):
-                    v.send(msg)
-                v.poll(0.01)
-        ovr = daemon.wait_event("overrides_unsupported", timeout=1)
-        esc = daemon.wait_event("no_esc_telemetry", timeout=1)
-    finally:
-        daemon.stop()
-        v.close()
+        v.t_us += 10_000
+        for msg in (v.attitude(), v.position(), v.imu()):
+            v.send(msg)
+        v.advance(0.01)
+    (ovr,) = v.events("overrides_unsupported")
+    (esc,) = v.events("no_esc_telemetry")
     assert "v1.14" in ovr["autopilot"] and esc["silent_s"] >= 5.0
     said = _gcs_texts(v.received, DAEMON_COMPONENT)
     assert (d.MAV_SEVERITY_ERROR, "Failsafe inoperative: PX4 v1.14.0 (SET_ACTUATOR_CONTROL_TARGET was removed in v1.14) "
             "takes no actuator overrides") in said, said  # fmt: skip
-    assert any(s == d.MAV_SEVERITY_WARNING and t.startswith("Failsafe blind: no ESC telemetry") for s, t in said), said
+    assert [t for s, t in said if t.startswith("Failsafe blind: no ESC telemetry")] == [
+        "Failsafe blind: no ESC telemetry for 5 s"
+    ]
+    v.send(v.esc_status())
+    v.advance(1.0)
+    assert v.events("no_esc_telemetry_cleared")
 
 
 # ---- logs that open in standard tools ------------------------------------------------------------

@@ -1,4 +1,3 @@
-# ruff: noqa: F811 - the MAVSDK fixture from test_px4_sitl is a test parameter here
 """End to end on the real PX4 v1.16.1 SITL: the real daemon (``failsafe run --autopilot px4-dds``) after a motor
 failure in our physics, over DDS ``ActuatorMotors`` (``sitl.harness.px4.fly_dds_failure``).
 
@@ -23,8 +22,6 @@ if PX4_DIR is None:
     )
 
 pytestmark = pytest.mark.slow
-
-from .test_px4_sitl import mavsdk_system  # noqa: E402, F401 - the same client fixture, on this module's own PX4
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +58,7 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     print("PX4 DDS daemon flight:", json.dumps(r))
     assert r["detected_motor"] == motor, r
     assert r["detection_latency_sim_ms"] < 100.0, r
-    assert r["offboard_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
+    assert r["control_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
     assert r["applied_after_detection_sim_ms"] is not None and r["applied_after_detection_sim_ms"] < 60.0, r
     assert r["daemon_aborted"] is None, r
     assert r["vehicle_config"] is not None and r["vehicle_config"]["event"] == "vehicle_config_checked", r["vehicle_config"]

@@ -24,8 +24,8 @@ if PX4_DIR is None:
         allow_module_level=True,
     )
 
-from failsafe.adapters.dds_transport import VEHICLE_CMD_DO_SET_MODE, Px4DdsTransport  # noqa: E402
-from failsafe.adapters.dds_types import ARMING_STATE_ARMED, NAV_STATE_OFFBOARD  # noqa: E402
+from failsafe.daemon.dds import VEHICLE_CMD_DO_SET_MODE, Px4DdsTransport  # noqa: E402
+from failsafe.daemon.dds_types import ARMING_STATE_ARMED, NAV_STATE_OFFBOARD  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -280,24 +280,6 @@ async def _sim_sleep(px4, seconds: float) -> float:
     while (t := px4.sim_request({"cmd": "status"})["sim_time_s"]) < t_end:
         await asyncio.sleep(0.1)
     return t
-
-
-@pytest.fixture(scope="module")
-def mavsdk_system(px4):
-    """One MAVSDK client for the module: PX4's onboard link answers the first peer that talked to it."""
-    from mavsdk import log_subscribe
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-
-    log_subscribe(lambda level, msg, file, line: True)
-
-    async def connect():
-        drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        await drone.add_any_connection(px4.mavlink_url)
-        return drone, await drone.first_autopilot(timeout_s=30.0)
-
-    drone, system = asyncio.run(connect())
-    assert system is not None, "MAVSDK did not discover PX4"
-    yield system
 
 
 def _mavsdk(system):

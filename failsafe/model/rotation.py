@@ -29,17 +29,6 @@ def euler_from_rotmat(r: Mat3) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def rotmat_from_euler(roll: float, pitch: float, yaw: float) -> Mat3:
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return (
-        cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
-        sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
-        -sp, cp * sr, cp * cr,
-    )  # fmt: skip
-
-
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
@@ -77,3 +66,10 @@ def tilt_deg(q) -> float:
     w, x, y, z = q
     r22 = 1.0 - 2.0 * (x * x + y * y)
     return math.degrees(math.acos(max(-1.0, min(1.0, r22))))
+
+
+def frd_from_ned(q, v_ned) -> tuple[float, float, float]:
+    """A NED vector in FRD body axes: R^T v, with R = :func:`quat_to_rotmat` of ``q``."""
+    r = quat_to_rotmat(q)
+    x, y, z = v_ned
+    return (r[0] * x + r[3] * y + r[6] * z, r[1] * x + r[4] * y + r[7] * z, r[2] * x + r[5] * y + r[8] * z)

@@ -373,8 +373,12 @@ def _log_has(path: Path, text: str) -> bool:
         return False
 
 
-def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, progress=print) -> tuple[dict, FlightRecord]:
+def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, progress=print,
+                 failsafe: str | Path | None = None) -> tuple[dict, FlightRecord]:  # fmt: skip
+    """Fly ``sc`` with the real processes; ``failsafe`` is the daemon's command (default: the ``failsafe`` beside
+    this ``sitl``), e.g. another install's, so that a companion computer's wheel flies against this SITL."""
     lb = sc.loopback
+    daemon_cmd = str(failsafe) if failsafe is not None else str(BIN / "failsafe")
     if lb is None:
         raise LoopbackError(f"scenario {sc.name} has no [loopback] section; run it with --offline")
     wall0 = time.perf_counter()
@@ -392,7 +396,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
         relay = procs.start("relay", relay_argv(lb.link, ports, out), out / "relay.log") if lb.link else None
         sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(sitl_cfg), *clock, "--report", str(out / "sitl.json"),
                                     "--truth-log", str(out / "truth.npy")], out / "sitl.log")  # fmt: skip
-        fs = procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(fs_cfg), "--log-format", "json",
+        fs = procs.start("failsafe", [daemon_cmd, "run", "--config", str(fs_cfg), "--log-format", "json",
                                       "--tlog", str(out / "failsafe.tlog"), "--name", sc.name], out / "failsafe.jsonl")  # fmt: skip
         tail = EventTail(out / "failsafe.jsonl")
         progress(
@@ -426,7 +430,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
             for e in tail.poll():
                 if e["event"] == "planned" and relay is not None and lb.link.blackout_s > 0 and blackout_at is None:
                     blackout_at = time.monotonic() + lb.link.blackout_after_plan_s
-                if e["event"] in ("detected", "engaging", "planned", "offboard_confirmed", "touchdown", "done", "aborted",
+                if e["event"] in ("detected", "engaging", "planned", "control_confirmed", "touchdown", "done", "aborted",
                                   "second_failure_out_of_scope", "telemetry_stale", "plan_fallback"):  # fmt: skip
                     extra = {k: e[k] for k in ("motor", "source", "duration_s", "vertical_speed_m_s", "reason") if k in e}
                     progress(f"  t={e.get('sim_time_s') or 0:7.2f} s  {e['event']:<20} {extra if extra else ''}")

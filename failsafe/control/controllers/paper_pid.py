@@ -17,19 +17,18 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from failsafe.control.controllers.base import (
     ControlOutput,
     PositionPid,
     VehicleState,
     arm_frame,
-    arm_inertia,
     birotor_motor_speeds,
     check_finite,
 )
-from failsafe.control.planner import Sample
-from failsafe.model.airframe import Airframe, Birotor
+from failsafe.control.linalg import expm
+from failsafe.control.planner import Setpoint
+from failsafe.model.airframe import Airframe, Birotor, arm_inertia
 from failsafe.model.rotation import euler_from_rotmat
 from failsafe.model.specs import spec
 
@@ -137,7 +136,7 @@ class PaperPid:
         self.att_integral = 0.0
         self.saturated = False
 
-    def update(self, t_s: float, state: VehicleState, setpoint: Sample) -> ControlOutput:
+    def update(self, t_s: float, state: VehicleState, setpoint: Setpoint) -> ControlOutput:
         check_finite(state, setpoint, t_s)
         g = self.gains
         m = self.airframe.mass_kg
