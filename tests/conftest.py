@@ -4,9 +4,9 @@ import pytest
 
 from failsafe.model.airframe import load_airframe
 from failsafe.model.resources import data_dir
+from sitl.harness.processes import free_udp_ports
 
 from .daemon_proc import DaemonProcess, Vehicle
-from .sitl_proc import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 FAILSAFE_DATA = data_dir("failsafe")  # the daemon's shipped defaults (failsafe/data/)
@@ -26,7 +26,7 @@ def paper_x_airframe():
 @pytest.fixture
 def daemon(tmp_path):
     """The real daemon on a free port and a healthy vehicle it has found; both always torn down."""
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     proc = DaemonProcess(port, tmp_path / "x.tlog")
     vehicle = None
     try:

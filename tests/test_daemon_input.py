@@ -39,6 +39,7 @@ import tomli_w
 from failsafe.core.settings import load_settings
 from failsafe.daemon.tlog import read_tlog
 from failsafe.mavlink import new_encoder, new_parser, parse_datagram
+from sitl.harness.processes import free_udp_ports
 
 from .daemon_proc import (
     DAEMON_CONFIG,
@@ -53,7 +54,7 @@ from .daemon_proc import (
     udp_socket_stats,
     wait_queue_below,
 )
-from .sitl_proc import ROOT, MavClient, SitlProcess, free_udp_port
+from .sitl_proc import ROOT, MavClient, SitlProcess
 
 # ---- 1. fuzzing ------------------------------------------------------------------------------------
 N_FUZZ = 100_000  # into the sans-IO policy
@@ -564,7 +565,7 @@ BAD_CONFIGS = [
 @pytest.mark.parametrize("edit, message", [pytest.param(e, m, id=i) for i, e, m in BAD_CONFIGS])
 def test_bad_config_names_the_field_value_and_range(config_copy, tmp_path, edit, message):
     path = config_copy(edit)
-    r = run_cli("run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{free_udp_port()}", "--log-format", "json",
+    r = run_cli("run", "--config", str(path), "--connect", f"udpin://127.0.0.1:{free_udp_ports(1)[0]}", "--log-format", "json",
                 "--tlog", str(tmp_path / "x.tlog"))  # fmt: skip
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert message in r.stderr, r.stderr
@@ -639,7 +640,7 @@ def test_inject_argument_errors_exit_2_naming_the_value(argv, message):
 
 
 def test_inject_without_a_vehicle_gives_up_after_its_timeout():
-    port = free_udp_port()
+    (port,) = free_udp_ports(1)
     t0 = time.monotonic()
     r = run_cli("inject", "--motor", "1", "--connect", f"udpin://127.0.0.1:{port}", "--timeout", "1", timeout=30)
     assert r.returncode == 1, (r.returncode, r.stderr)
@@ -650,8 +651,8 @@ def test_inject_without_a_vehicle_gives_up_after_its_timeout():
 @pytest.mark.slow
 @pytest.mark.parametrize("enabled", [False, True], ids=["SYS_FAILURE_EN=0", "SYS_FAILURE_EN=1"])
 def test_inject_against_the_sitl(enabled):
-    gcs = free_udp_port()
-    sitl = SitlProcess(*(["--param", "SYS_FAILURE_EN=1"] if enabled else []), onboard_remote=free_udp_port(), gcs_remote=gcs)
+    gcs, onboard = free_udp_ports(2)
+    sitl = SitlProcess(*(["--param", "SYS_FAILURE_EN=1"] if enabled else []), onboard_remote=onboard, gcs_remote=gcs)
     try:
         sitl.start()
         r = run_cli("inject", "--motor", "1", "--connect", f"udpin://127.0.0.1:{gcs}", "--timeout", "10", timeout=60)

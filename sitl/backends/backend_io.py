@@ -168,7 +168,9 @@ def run_backend(args, core: ExternalBackend, serve, bind: tuple[str, int], banne
     for m in args.fail_motor or ():
         core.set_failed(m, True)
     fail_at = parse_fail_at(args.fail_at)
-    control = host_port(args.control, "--control") if args.control else None
+    from failsafe.mavlink import parse_host_port
+
+    control = parse_host_port(args.control, "--control", allow_zero=True) if args.control else None
     sitl, af = core.physics.sitl, core.physics.af
     log(
         f"airframe {af.name}, gyroscopics {sitl.vehicle.gyroscopics}, seed {core.seed}, wind {list(sitl.wind.wind_ned_m_s)} m/s "
