@@ -405,8 +405,13 @@ def test_fail_at_is_checked(text, match):
     assert backend_io.parse_fail_at("2@60") == (2, 60.0) and backend_io.parse_fail_at(None) is None
 
 
-@pytest.mark.parametrize("text", ["localhost", "h:99999", "h:x"])
-def test_control_address_is_checked(text):
-    with pytest.raises(ConfigError, match="HOST:PORT"):
-        backend_io.host_port(text, "--control")
-    assert backend_io.host_port(":9", "--control") == ("127.0.0.1", 9)
+@pytest.mark.parametrize(
+    ("text", "match"), [("localhost", "is not HOST:PORT"), ("h:99999", "out of range"), ("h:x", "is not HOST:PORT")]
+)
+def test_control_address_is_checked(text, match):
+    """The backends' --control goes through the one HOST:PORT parser (failsafe.mavlink.parse_host_port)."""
+    from failsafe.mavlink import parse_host_port
+
+    with pytest.raises(ValueError, match=match):
+        parse_host_port(text, "--control", allow_zero=True)
+    assert parse_host_port(":9", "--control") == ("127.0.0.1", 9) and parse_host_port("9", "--control") == ("127.0.0.1", 9)

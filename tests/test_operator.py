@@ -100,7 +100,13 @@ def test_gcs_hears_the_failsafe_sequence_for_an_injected_failure(flight):
         "Failsafe touchdown",
         "Failsafe done",
     ]
-    assert texts[0] == f"Failsafe {__version__} monitoring (reduced_attitude)"  # the first says which build guards it
+    # the daemon's first STATUSTEXT on the wire says which build guards the vehicle (read from its flight log: the GCS
+    # may join the SITL's GCS link after it was forwarded)
+    from failsafe.daemon.tlog import HEADER_PREFIX, read_tlog
+
+    sent = [m.text for _, m in read_tlog(flight["tlog"]) if m.get_type() == "STATUSTEXT"
+            and m.get_srcComponent() == DAEMON_COMPONENT and not m.text.startswith(HEADER_PREFIX)]  # fmt: skip
+    assert sent[0] == f"Failsafe {__version__} monitoring (reduced_attitude)", sent[:3]
     where = [next((i for i, t in enumerate(texts) if t.startswith(s)), None) for s in steps]
     assert None not in where and where == sorted(where), (texts, [e["event"] for e in daemon.events()], sitl.log_text()[-1500:])
     sev = dict((t, s) for s, t in said)

@@ -24,9 +24,9 @@ import pytest
 
 from failsafe import __version__
 from sitl.harness.loopback import BIN
+from sitl.harness.processes import free_udp_ports
 
 from .conftest import ROOT, SITL_DATA
-from .sitl_proc import free_udp_port
 
 GENERATED = {"configuration.md", "sitl-configuration.md"}  # the config references, kept by test_docs.py
 DOCS = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))] if p.name not in GENERATED)
@@ -332,7 +332,8 @@ def test_failsafe_init_writes_editable_copies_that_check_and_run(config, autopil
     work = tmp_path / "work"
     work.mkdir()
     started, _ = _daemon_starts_and_stops(
-        [str(BIN / "failsafe"), "run", "--config", str(etc / config), "--connect", f"udpin://127.0.0.1:{free_udp_port()}"], work
+        [str(BIN / "failsafe"), "run", "--config", str(etc / config), "--connect", f"udpin://127.0.0.1:{free_udp_ports(1)[0]}"],
+        work,
     )
     assert f"version={__version__}" in started and f"autopilot={autopilot}" in started and "airframe=my_quad" in started, started
     assert f"tlog={work / 'out' / 'logs'}" in started, started  # log.tlog_dir: relative to the working directory
@@ -343,7 +344,7 @@ def test_failsafe_run_px4_dds_with_its_documented_flags(tmp_path):
     """docs/autopilots.md: `failsafe run --config failsafe:failsafe_px4_dds.toml [--connect ...] [--system-id N]
     [--dds-domain N] [--dds-namespace px4_N]` from the shipped file: the DDS transport opens, the daemon stops cleanly."""
     started, log = _daemon_starts_and_stops(
-        [str(BIN / "failsafe"), "run", "--config", "failsafe:failsafe_px4_dds.toml", "--connect", f"udpin://127.0.0.1:{free_udp_port()}",
+        [str(BIN / "failsafe"), "run", "--config", "failsafe:failsafe_px4_dds.toml", "--connect", f"udpin://127.0.0.1:{free_udp_ports(1)[0]}",
          "--system-id", "2", "--dds-domain", "7", "--dds-namespace", "px4_1"], tmp_path,
     )  # fmt: skip
     assert "autopilot=px4-dds" in started, started
@@ -364,7 +365,7 @@ def _free_px4_instance() -> int:
 def test_sitl_px4_sim_serves_its_control_port_with_its_documented_flags(tmp_path):
     """docs/autopilots.md: `sitl px4-sim [--instance N] [--control 127.0.0.1:PORT] [--fail-motor N] [--fail-at N@SIM_S]
     [--seed N]` without PX4: it listens for PX4, answers its control port with the motor failed, stops on SIGTERM."""
-    n, ctrl = _free_px4_instance(), free_udp_port()
+    n, (ctrl,) = _free_px4_instance(), free_udp_ports(1)
     p = subprocess.Popen(
         [str(BIN / "sitl"), "px4-sim", "--instance", str(n), "--control", f"127.0.0.1:{ctrl}", "--fail-motor", "2",
          "--fail-at", "3@5", "--seed", "7", "--report", str(tmp_path / "px4sim.json")],

@@ -35,13 +35,6 @@ def parse_fail_at(text: str | None) -> tuple[int, float] | None:
     return fail_at
 
 
-def host_port(text: str, flag: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ConfigError(flag, flag.lstrip("-"), text, "HOST:PORT with PORT 0..65535", "is not valid")
-    return host or "127.0.0.1", int(port)
-
-
 def make_core(args, load_config, default_config, core_class, instance_of: str):
     """A backend command's config (``--config``, else ``default_config``) and core (with ``--sitl``,
     ``--airframe`` and ``--seed``), the seed and ``--instance`` checked (``instance_of``: the firmware's flag)."""
