@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import pytest
@@ -59,3 +60,30 @@ def mavsdk_system(px4):
     drone, system = asyncio.run(connect())
     assert system is not None, "MAVSDK did not discover PX4"
     yield system
+
+
+# ---- two workers (make test runs pytest -n 2): real-time tests run alone ------------------------------------------
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        "exclusive: a real-time test whose timing the other worker's load would distort; under pytest-xdist it "
+        "waits until no other test runs, and no other test starts until it ends",
+    )
+
+
+@pytest.fixture(autouse=True)
+def _exclusive_or_shared(request, tmp_path_factory):
+    """Under xdist every test holds a shared lock on one file for its run, an ``exclusive`` test an exclusive one
+    (a readers-writer lock across the worker processes); without xdist nothing is locked."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        yield
+        return
+    import fcntl
+
+    path = tmp_path_factory.getbasetemp().parent / "exclusive.lock"  # the workers' basetemps share this parent
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX if request.node.get_closest_marker("exclusive") else fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)

@@ -178,6 +178,7 @@ def _vehicle_heartbeats(port: int, autopilot: int, seconds: float, version: int 
     return got
 
 
+@pytest.mark.slow  # the real failsafe run process
 @pytest.mark.parametrize(("autopilot", "forced", "adapter"), [
     (d.MAV_AUTOPILOT_ARDUPILOTMEGA, None, "ardupilot"),
     (d.MAV_AUTOPILOT_PX4, "ardupilot", "ardupilot"),
@@ -201,6 +202,7 @@ def test_the_daemon_picks_the_adapter_from_the_first_heartbeat_or_keeps_the_forc
         daemon.stopped()
 
 
+@pytest.mark.slow  # the real failsafe run process
 @pytest.mark.parametrize(("version", "adapter"), [((1, 16, 1), "px4-dds"), ((1, 13, 3), "px4")])
 def test_auto_picks_px4_dds_for_a_px4_of_v1_14_or_later_from_its_autopilot_version(tmp_path, version, adapter):
     """link.autopilot = "auto" with a [px4_dds] table (the PX4-DDS config, --autopilot auto): a PX4 HEARTBEAT

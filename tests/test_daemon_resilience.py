@@ -107,6 +107,7 @@ class FailedVehicle(Vehicle):
         return super().esc_info_msg(failed_motor or self.failed, index)
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
 def test_kill_9_restarted_at_once_streams_within_the_override_timeout(tmp_path):
     """Daemon 1 flies the vehicle and is killed; daemon 2, started at once without --connect,

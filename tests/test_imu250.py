@@ -139,6 +139,7 @@ def test_rates_that_cannot_be_honoured_are_refused(hz):
     assert "1000, 500, 333.333, 250, 200" in text and "100 Hz" in text
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
 def test_sitl_run_sends_the_imu_at_250_hz(tmp_path):
     """The real `sitl run` process at highres_imu_hz = 250, real time, over loopback UDP."""

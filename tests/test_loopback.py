@@ -243,6 +243,7 @@ def test_sigterm_mid_landing_lands_first_then_exits_0(tmp_path):
     assert rep["touchdowns"][-1]["outcome"] == "landed" and not rep["armed"]
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 def test_stale_telemetry_holds_safe_descent_and_resumes(tmp_path):
     """Real time: the SITL process is frozen (SIGSTOP) for 0.5 s mid-landing.  The gap is flown on
     the state prediction (control.predict_state) for telemetry.model_predict_max_s, here 0.2 s, then

@@ -160,6 +160,7 @@ def test_a_loopback_case_is_the_drawn_case_on_the_relay(tmp_path):
     assert loopback_lockstep({**c, "link_loss": 0.0, "link_delay_s": 0.001, "link_jitter_s": 0.0005})
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
 def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     """`sitl montecarlo --loopback 1`: run 0 of seed 1 (5.8 m, 3 m/s, '+' frame, propeller lost,

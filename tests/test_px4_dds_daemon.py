@@ -21,7 +21,7 @@ if PX4_DIR is None:
         allow_module_level=True,
     )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.exclusive]  # the simulator and the daemon in real time
 
 
 @pytest.fixture(scope="module")

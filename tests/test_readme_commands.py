@@ -28,6 +28,8 @@ from sitl.harness.processes import free_udp_ports
 
 from .conftest import ROOT, SITL_DATA
 
+pytestmark = pytest.mark.slow  # every test here starts the documented commands as fresh processes
+
 GENERATED = {"configuration.md", "sitl-configuration.md"}  # the config references, kept by test_docs.py
 DOCS = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))] if p.name not in GENERATED)
 RESULTS = ROOT / "docs" / "results.md"  # where the tables that sitl table and sitl envelope rewrite live
@@ -265,6 +267,7 @@ def test_the_install_leaves_the_mavlink_dialect_compiled():
     assert os.stat(pyc).st_mtime >= os.stat(src).st_mtime - 1.0
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
 def test_bench_resilience_flies_one_lossy_landing_as_a_fresh_process(tmp_path):
     """docs/results.md, "Lossy links": `bench/resilience.py` runs the issue-11 cases; one 20 % loss run here, in

@@ -234,6 +234,7 @@ def test_hover_failure_lands_through_duplicating_delaying_relay_lockstep(tmp_pat
     assert relay["forward_duplicated"] > 100 and relay["back_duplicated"] > 100
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
 def test_hover_failure_lands_through_20_percent_loss_real_time(tmp_path):
     """Real time, 20 % loss both ways: the handshake asks again until confirmed, the landing goes on."""
@@ -256,6 +257,7 @@ def test_hover_failure_lands_through_20_percent_loss_real_time(tmp_path):
     assert 0.15 < relay["forward_dropped"] / relay["forward_received"] < 0.25
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
 def test_the_daemon_measures_a_slow_link_and_redesigns_its_loop_before_the_failure(tmp_path):
     """Issue 8: the loop delay is measured online (TIMESYNC round trips through the relay's

@@ -107,6 +107,7 @@ def rates(msgs, names):
     return {n: by[n] / span for n in names}, span
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 def test_hostile_input_leaves_telemetry_at_configured_rates(tmp_path):
     rng = random.Random(20260101)
     gcs = MavClient(245, 190)

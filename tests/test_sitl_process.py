@@ -41,6 +41,7 @@ def ground_sitl():
     assert rc == 0, sitl.log_text()
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 def test_identity_and_telemetry_rates(ground_sitl):
     sitl, gcs, onboard = ground_sitl
     gcs.drain()
@@ -207,6 +208,7 @@ def test_failure_injection_esc_info_at_once_and_arming_refused(ground_sitl):
         gcs.wait("PARAM_VALUE", lambda m: m.param_id == "SYS_FAILURE_EN" and param_value(m) == 0)
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 def test_overrides_only_from_the_companion_in_offboard_and_timeout(tmp_path):
     gcs, comp, intruder = MavClient(245, 190), MavClient(1, 191), MavClient(1, 200)
     report = tmp_path / "report.json"
@@ -403,6 +405,7 @@ def test_without_esc_telemetry_no_esc_message_and_no_failure_told(tmp_path):
     assert "Motor 2: off (injected)" in sitl.log_text()
 
 
+@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 def test_real_time_catch_up_after_a_stall_keeps_the_override_stream(tmp_path):
     """A 0.22 s stall of the SITL (below realtime_max_lag_s, so it catches up in a burst) while the
     companion streams overrides: the burst serves the sockets between ticks and the stream's

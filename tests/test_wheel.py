@@ -20,7 +20,9 @@ BASE_MAX_MB = 300  # issue 21's ceiling for the base install in a fresh venv
 
 
 def _run(*args, timeout=600, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    # a clean environment: a PYTHONPATH pointing at a checkout would show pip this package as installed already
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
+    return subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env)
 
 
 def _size_mb(path: Path) -> float:
