@@ -48,7 +48,7 @@ def vehicle():
             print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
 
 
-@pytest.mark.parametrize("motor", [1, 2, 3, 4])
+@pytest.mark.parametrize("motor", [1, 3])  # one motor of each opposite pair (docs/results.md has the 4-motor campaign)
 def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle, motor):
     sitl, gcs = vehicle
     r = fly_failure(sitl, gcs, motor)
