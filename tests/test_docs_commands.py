@@ -418,7 +418,7 @@ RETIRED = [
     r"\bset_mode_requested\b",
     r"`config/",
     r"(?<![\w/])config/(failsafe|sitl|airframes|scenarios|controllers|starts)",
-    r"(?<![\w_/])(link|detector|smith|flightlog|px4_dds_adapter|px4_dds_types|vehicle|server)\.py\b",
+    r"(?<![\w_/])(link|detector|smith|flightlog|px4_dds_adapter|px4_dds_types|vehicle)\.py\b",
     r"(?<![\w_])sitl/(physics|config|touchdown|geodesy|offline|loopback|relay|scenario|metrics|montecarlo|envelope|bound|table"
     r"|ardupilot_json|px4_sim|ardupilot_run|px4_run|detection)\.py\b",
     r"\bfailsafe/(config|settings|detector|smith|link|events|flightlog|service)\.py\b",
