@@ -602,22 +602,11 @@ def main(argv=None) -> int:
     if missing is not None:
         print(f"error: {missing}", file=sys.stderr)
         return 1
-    try:
+    from failsafe.tools.cli import run_guarded
+
+    def call() -> int:
         with sigint_held():  # build_parser imports the controllers and the physics (numba)
             args = build_parser().parse_args(argv)
-        rc = args.func(args)
-        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit flush
-        return rc
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
-        print(f"error: {exc.filename or exc}: no such file", file=sys.stderr)
-        return 1
-    except BrokenPipeError:
-        from failsafe.tools.cli import closed_pipe
+        return args.func(args)
 
-        return closed_pipe("sitl")
-    except KeyboardInterrupt:  # child processes are stopped by the finally blocks on the way out
-        print("sitl: interrupted (SIGINT)", file=sys.stderr)
-        return 130
+    return run_guarded("sitl", call)

@@ -371,9 +371,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    return run_guarded("failsafe", lambda: _dispatch(build_parser().parse_args(argv)))
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    return args.func(args)
+
+
+def run_guarded(prog: str, call) -> int:
+    """Run a command line's ``call`` and turn what a user can cause into one line and an exit code.
+
+    Bad input (config, values, a port in use) exits 2; a missing file or extra exits 1; a
+    closed stdout pipe exits 141 and SIGINT 130, each without a traceback. Anything else is a
+    defect and raises.
+    """
     try:
-        args = build_parser().parse_args(argv)
-        rc = args.func(args)
+        rc = call()
         sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit flush
         return rc
     except (ConfigError, ValueError) as exc:
@@ -392,10 +405,10 @@ def main(argv=None) -> int:
             print(f"error: {exc.filename or exc}: no such file", file=sys.stderr)
             return 1
         if isinstance(exc, BrokenPipeError):
-            return closed_pipe("failsafe")
+            return closed_pipe(prog)
         raise
-    except KeyboardInterrupt:
-        print("failsafe: interrupted (SIGINT)", file=sys.stderr)
+    except KeyboardInterrupt:  # child processes are stopped by the finally blocks on the way out
+        print(f"{prog}: interrupted (SIGINT)", file=sys.stderr)
         return 130
 
 
