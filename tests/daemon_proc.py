@@ -147,6 +147,30 @@ class Telemetry:
 
     def __init__(self, t0_s: float = 1000.0):
         self.t_us = int(t0_s * 1e6)
+        self.sent = 0
+        self.ticks = 0
+
+    def send(self, msg) -> None:
+        raise NotImplementedError  # a subclass puts the message on its link
+
+    def status(self) -> None:
+        self.send(self.heartbeat())
+        self.send(self.landed())
+
+    def sample(self) -> None:
+        """The next 10 ms sample, HIGHRES_IMU last (it closes the sample)."""
+        self.t_us += 10_000
+        for msg in (self.attitude(), self.position(), self.esc_status(), self.outputs(), self.imu()):
+            self.send(msg)
+
+    def tick(self) -> None:
+        """One 10 ms tick: the status at 1 Hz, the sample, ESC_INFO at 10 Hz."""
+        if self.ticks % 100 == 0:
+            self.status()
+        self.sample()
+        if self.ticks % 10 == 0:
+            self.send(self.esc_info_msg())
+        self.ticks += 1
 
     def heartbeat(self, armed: bool = True):
         base = d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (d.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
@@ -192,9 +216,7 @@ class Vehicle(Telemetry):
     def __init__(self, daemon_port: int, t0_s: float = 1000.0):
         super().__init__(t0_s)
         self.link = MavClient(*VEHICLE).connect(daemon_port)
-        self.sent = 0
         self.received: list = []
-        self.ticks = 0
 
     # sending
     def send(self, msg) -> None:
@@ -204,24 +226,6 @@ class Vehicle(Telemetry):
     def send_raw(self, data: bytes) -> None:
         self.link.send_raw(data)
         self.sent += 1
-
-    def status(self) -> None:
-        self.send(self.heartbeat())
-        self.send(self.landed())
-
-    def sample(self) -> None:
-        """The next 10 ms sample, HIGHRES_IMU last (it closes the sample)."""
-        self.t_us += 10_000
-        for msg in (self.attitude(), self.position(), self.esc_status(), self.outputs(), self.imu()):
-            self.send(msg)
-
-    def tick(self) -> None:
-        if self.ticks % 100 == 0:
-            self.status()
-        self.sample()
-        if self.ticks % 10 == 0:
-            self.send(self.esc_info_msg())
-        self.ticks += 1
 
     # receiving
     def poll(self, seconds: float) -> None:
@@ -329,8 +333,6 @@ class CoreLink(Telemetry):
         self.actions: list = []
         self.received: list = []  # what the daemon sent to the vehicle's address, parsed
         self.datagrams: list[tuple] = []  # (frames, copies) of every datagram to the vehicle
-        self.sent = 0
-        self.ticks = 0
         self._timer_due: float | None = None
         period = 1.0 / self.s.control.rate_hz
         self._periodic = [[period, self.now + period, self.core.stream_tick], [1.0 / self.s.link.heartbeat_hz, self.now + 1.0, self.core.heartbeat],
@@ -385,23 +387,6 @@ class CoreLink(Telemetry):
 
     def other(self, addr=OTHER_ADDR, system: int = 2, component: int = 1) -> _Address:
         return _Address(self, addr, system, component)
-
-    def status(self) -> None:
-        self.send(self.heartbeat())
-        self.send(self.landed())
-
-    def sample(self) -> None:
-        self.t_us += 10_000
-        for msg in (self.attitude(), self.position(), self.esc_status(), self.outputs(), self.imu()):
-            self.send(msg)
-
-    def tick(self) -> None:
-        if self.ticks % 100 == 0:
-            self.status()
-        self.sample()
-        if self.ticks % 10 == 0:
-            self.send(self.esc_info_msg())
-        self.ticks += 1
 
     def fly(self, seconds: float, hook=None) -> None:
         """Healthy telemetry for ``seconds`` of simulated time; ``hook(k)`` runs after tick k."""
