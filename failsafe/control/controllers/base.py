@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from failsafe.control.planner import Setpoint
 from failsafe.model.airframe import Airframe, Birotor
 from failsafe.model.rotation import quat_to_rotmat
+from failsafe.model.specs import spec
 
 
 class NonFiniteInput(ValueError):
@@ -77,6 +78,16 @@ def _check_finite_fields(state: VehicleState, setpoint: Setpoint, t_s: float) ->
             raise NonFiniteInput(f"setpoint.{name}", v)
 
 
+@dataclass(frozen=True)
+class PositionGains:
+    """The gains of the position PID (12), which every controller's outer loop shares (per axis N, E, D)."""
+
+    kp_pos_1_s2: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s^2")
+    kd_pos_1_s: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s")
+    ki_pos_1_s3: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s^3")
+    integral_limit_m_s2: float = spec(ge=0.0, le=100.0, unit="m/s^2")
+
+
 class PositionPid:
     """The position PID (12) with integral action and anti-windup.
 
@@ -89,6 +100,10 @@ class PositionPid:
         self.limit = integral_limit_m_s2
         self.dt_s = dt_s
         self.reset()
+
+    @classmethod
+    def from_gains(cls, gains: PositionGains, dt_s: float) -> PositionPid:
+        return cls(gains.kp_pos_1_s2, gains.kd_pos_1_s, gains.ki_pos_1_s3, gains.integral_limit_m_s2, dt_s)
 
     def reset(self) -> None:
         self.integral_m_s = [0.0, 0.0, 0.0]

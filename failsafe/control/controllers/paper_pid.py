@@ -20,6 +20,7 @@ import numpy as np
 
 from failsafe.control.controllers.base import (
     ControlOutput,
+    PositionGains,
     PositionPid,
     VehicleState,
     arm_frame,
@@ -34,11 +35,7 @@ from failsafe.model.specs import spec
 
 
 @dataclass(frozen=True)
-class PaperPidGains:
-    kp_pos_1_s2: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s^2")
-    kd_pos_1_s: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s")
-    ki_pos_1_s3: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s^3")
-    integral_limit_m_s2: float = spec(ge=0.0, le=100.0, unit="m/s^2")
+class PaperPidGains(PositionGains):
     kp_att_1_s2: float = spec(ge=0.0, le=1e5, unit="1/s^2")
     kd_att_1_s: float = spec(ge=0.0, le=1e4, unit="1/s")
     ki_att_1_s3: float = spec(ge=0.0, le=1e5, unit="1/s^3")
@@ -123,7 +120,7 @@ class PaperPid:
         self.gains = gains
         self.dt_s = dt_s
         self.j, self.jinv = arm_inertia(airframe, birotor)
-        self.pos = PositionPid(gains.kp_pos_1_s2, gains.kd_pos_1_s, gains.ki_pos_1_s3, gains.integral_limit_m_s2, dt_s)
+        self.pos = PositionPid.from_gains(gains, dt_s)
         self.filter = SecondOrderFilter(gains.reference_filter_cutoff_rad_s, gains.reference_filter_damping, dt_s)
         # tau_psi = -s c u / rho_u: the drag reaction of the pair, s its spin sign
         self.yaw_torque_per_thrust = -birotor.spin_sign * airframe.drag_coeff_n_m_s2 / airframe.thrust_coeff_n_s2

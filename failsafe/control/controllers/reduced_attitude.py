@@ -32,6 +32,7 @@ from operator import mul
 
 from failsafe.control.controllers.base import (
     ControlOutput,
+    PositionGains,
     PositionPid,
     VehicleState,
     arm_frame,
@@ -44,11 +45,7 @@ from failsafe.model.specs import spec
 
 
 @dataclass(frozen=True)
-class ReducedAttitudeGains:
-    kp_pos_1_s2: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s^2")
-    kd_pos_1_s: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s")
-    ki_pos_1_s3: tuple[float, ...] = spec(ge=0.0, le=1e4, length=3, unit="1/s^3")
-    integral_limit_m_s2: float = spec(ge=0.0, le=100.0, unit="m/s^2")
+class ReducedAttitudeGains(PositionGains):
     q_axis: float = spec(ge=0.0, le=1e9, unit="1/rad^2")
     q_rate: float = spec(ge=0.0, le=1e9, unit="s^2/rad^2")
     r_torque: float = spec(gt=0.0, le=1e12, unit="1/(N m)^2")
@@ -82,7 +79,7 @@ class ReducedAttitude:
         # the realised torque's own update row, T_{k+1} = row . z_k + b_t u_k (lagging rotors only)
         self.t_row = tuple(float(v) for v in d.ad[4]) if d.n_plant == 5 else ()
         self.t_b = float(d.bd[4, 0]) if d.n_plant == 5 else 0.0
-        self.pos = PositionPid(gains.kp_pos_1_s2, gains.kd_pos_1_s, gains.ki_pos_1_s3, gains.integral_limit_m_s2, dt_s)
+        self.pos = PositionPid.from_gains(gains, dt_s)
         self.cos_max_tilt = math.cos(math.radians(gains.max_tilt_cmd_deg))
         self.fz_floor_m_s2 = gains.min_vertical_demand_fraction * airframe.gravity_m_s2
         self.weight_n = airframe.mass_kg * airframe.gravity_m_s2
