@@ -411,7 +411,10 @@ def test_make_targets_run_what_the_docs_say(target, recipe):
     """`make check`, `make test` and the lint they start cannot run inside the suite they run (CI runs `make test`);
     `make demo` runs its command in test_make_demo_command_lands and the firmware demos need the firmware.  A dry
     run (`make -n`, its own process) holds each recipe to what the docs say it runs."""
-    r = subprocess.run(["make", "-n", target], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}  # CI runs this under make
+    r = subprocess.run(
+        ["make", "--no-print-directory", "-n", target], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr
     lines = [ln.strip() for ln in r.stdout.splitlines()]
     tail = lines[-len(recipe) :]  # after the venv's set-up, when pyproject.toml is newer than the stamp
