@@ -115,9 +115,43 @@ def cmd_scenario(args) -> int:
     return 0 if report["outcome"] == "landed" else 1
 
 
+def _ms_list(name: str, text: str | None) -> list[float]:
+    if text is None:
+        raise ConfigError(name, name.lstrip("-"), None, "a comma-separated list of ms, e.g. 30,50", "is missing (with --bound)")
+    try:
+        return [float(v) * 1e-3 for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(
+            name, name.lstrip("-"), text, "a comma-separated list of ms, e.g. 30,50", "is not a list of numbers"
+        ) from None
+
+
+def cmd_min_altitude_bound(args) -> int:
+    """The height below which no controller saves the vehicle, from the bound, per lag and reaction."""
+    from sitl.analysis.bound import min_altitude
+
+    taus, reactions = _ms_list("--tau-ms", args.tau_ms), _ms_list("--reaction-ms", args.reaction_ms)
+    down = None if args.tau_down_ms is None else args.tau_down_ms * 1e-3
+    print(
+        f"the least hover height any controller survives from, per motor lag and reaction delay ({args.strategy}, from the bound):"
+    )
+    rows = min_altitude(args.airframe, taus, reactions, down, args.strategy, args.during_reaction)
+    if args.report:
+        write_report({"min_altitude": rows}, args.report)
+        print(f"wrote {args.report}")
+    return 0
+
+
 def cmd_min_altitude(args) -> int:
     """Bisection over the hover altitude of a ground-start loopback scenario."""
     import dataclasses
+
+    if args.bound:
+        if args.file is not None:
+            raise ConfigError("--bound", "file", args.file, "no scenario file with --bound (it flies the 5 m hover)", "is given")
+        return cmd_min_altitude_bound(args)
+    if args.file is None:
+        raise ConfigError("sitl min-altitude", "file", None, "a ground-start loopback scenario, or --bound", "is missing")
 
     from sitl.harness.loopback import LoopbackError, run_loopback
     from sitl.harness.scenario import load_scenario
@@ -199,42 +233,62 @@ def cmd_envelope(args) -> int:
     return 0
 
 
-def cmd_bound(args) -> int:
-    import json
+def _bound_scenario(args):
+    """The scenario of ``sitl bound`` / ``sitl min-altitude --bound``: a file, or the 5 m hover shortcut."""
+    from sitl.analysis.bound import hover_scenario, with_reaction
+    from sitl.harness.scenario import load_scenario
 
-    from sitl.analysis.bound import plot, search
-
-    print(
-        f"searching the best failure transient offline: motor lag {args.tau_ms:g} ms, reaction {args.reaction_ms:g} ms, "
-        f"corrections over the first {args.window_ms:g} ms, {args.generations} generations ..."
-    )
-    try:
-        res = search(
-            args.tau_ms * 1e-3,
-            args.reaction_ms * 1e-3,
-            args.window_ms * 1e-3,
-            args.horizon_s,
-            args.generations,
-            args.seed,
-            args.sigma,
+    shortcut = args.tau_ms is not None or args.reaction_ms is not None or args.tau_down_ms is not None
+    if args.scenario is not None and shortcut:
+        raise ConfigError("--tau-ms", "tau_ms", args.tau_ms, "either SCENARIO or the shortcuts", "is given with a SCENARIO file")
+    if args.scenario is None:
+        if args.tau_ms is None or args.reaction_ms is None:
+            raise ConfigError(
+                "sitl bound",
+                "tau_ms/reaction_ms",
+                None,
+                "a SCENARIO file, or --tau-ms and --reaction-ms (the 5 m hover)",
+                "are missing",
+            )
+        sc = hover_scenario(
+            args.tau_ms * 1e-3, args.reaction_ms * 1e-3, None if args.tau_down_ms is None else args.tau_down_ms * 1e-3
         )
-    except RuntimeError as exc:  # the optional package is missing
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    sh, be = res["shipped"], res["best"]
-    print(
-        f"shipped loop: {sh['outcome']}, {sh['altitude_lost_m']:.3f} m of altitude lost, touchdown {sh['touchdown_speed_m_s']:.2f} m/s"
+    else:
+        sc = load_scenario(args.scenario)
+    return with_reaction(sc, args.during_reaction)
+
+
+def _bound_summary(r: dict) -> str:
+    t = r["bound_terminal"]
+    state = (
+        f"recoverable at {r['horizon_s']:g} s: tilt {t['tilt_deg']:.1f} deg, sinking {t['down_speed_m_s']:+.2f} m/s"
+        if r["recoverable"]
+        else f"NOT recoverable within {r['horizon_s']:g} s (a terminal condition misses by {max(r['terminal_slack']):.3g})"
     )
-    print(
-        f"best found:   {be['outcome']}, {be['altitude_lost_m']:.3f} m of altitude lost, touchdown {be['touchdown_speed_m_s']:.2f} m/s "
-        f"({res['flights']} flights, {res['wall_time_s']:.0f} s)"
+    return "\n".join(
+        [
+            f"bound:        {r['bound_altitude_loss_m']:.3f} m of altitude lost ({state})",
+            f"re-simulated: {r['resimulated_altitude_loss_m']:.3f} m in the project's physics (1 ms RK4)",
+            f"shipped loop: {r['loop_altitude_loss_m']:.3f} m over the same window, {r['loop_outcome']}",
+            f"starts: {len(r['starts'])}, spread {r['starts_spread_m']:.3f} m; {r['wall_time_s']:.0f} s",
+        ]
     )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({k: v for k, v in res.items() if not k.startswith("_")}, indent=1))
-        print(f"wrote {args.json}")
+
+
+def cmd_bound(args) -> int:
+    from sitl.analysis.bound import bound, plot, public
+
+    if not 1 <= args.starts <= 20:
+        raise ConfigError("--starts", "starts", args.starts, "1..20", "is out of range")
+    if not 0.5 <= args.horizon_s <= 5.0:
+        raise ConfigError("--horizon-s", "horizon_s", args.horizon_s, "0.5..5 s", "is out of range")
+    sc = _bound_scenario(args)
+    r = bound(sc, args.strategy, starts=args.starts, horizon_s=args.horizon_s, seed=args.seed)
+    print(_bound_summary(r))
+    write_report(public(r), args.report)
+    print(f"wrote {args.report}")
     if args.plot:
-        plot(res, Path(args.plot))
+        plot(r, Path(args.plot))
         print(f"wrote {args.plot}")
     return 0
 
@@ -248,6 +302,8 @@ def cmd_montecarlo(args) -> int:
         raise ConfigError("--jobs", "jobs", args.jobs, "1..1024", "is out of range")
     if not 0 <= args.loopback <= args.runs:
         raise ConfigError("--loopback", "loopback", args.loopback, f"0..{args.runs} (at most --runs)", "is out of range")
+    if not 0 <= args.bound <= args.runs:
+        raise ConfigError("--bound", "bound", args.bound, f"0..{args.runs} (at most --runs)", "is out of range")
     r = main_montecarlo(
         args.runs,
         args.seed,
@@ -256,6 +312,7 @@ def cmd_montecarlo(args) -> int:
         Path(args.report),
         Path(args.plots) if args.plots else None,
         loopback=args.loopback,
+        bound=args.bound,
     )
     lo, hi = r["wilson95"]
     print(
@@ -278,6 +335,15 @@ def cmd_montecarlo(args) -> int:
             lost = c.get("loopback_altitude_lost_m", math.nan)
             print(f"  {c['index']:<4d} {c['clock']:<10s} {c['offline_outcome']:<9s} {c['loopback_outcome']:<9s} "
                   f"{c['offline_detection_latency_ms']:6.1f} / {det:6.1f}{'':26s}{c['offline_altitude_lost_m']:6.2f} / {lost:6.2f}")  # fmt: skip
+    b = r.get("bound")
+    if b:
+        lo, hi = b["wilson95"]
+        print(
+            f"bound: {b['survivable']} of {b['cases']} solved cases were survivable ({b['not_survivable']} not, "
+            f"{b['errors']} errors); the loop landed {b['loop_landed_of_survivable']} of them = "
+            f"{100 * b['survival_of_survivable']:.1f} % (Wilson 95 %: {100 * lo:.1f}-{100 * hi:.1f} %); "
+            f"{len(b['lost_survivable'])} survivable cases lost, written as scenarios"
+        )
     print(f"report {args.report}; {len(r['failed_cases'])} failed cases written beside it")
     return 0
 
@@ -458,6 +524,20 @@ def cmd_config_reference(args) -> int:
     return emit(sitl_reference(), args.out)
 
 
+def _bound_args(sp) -> None:
+    sp.add_argument("scenario", nargs="?", help="a scenario file: the airframe, the start state, the lag and the reaction delay")
+    sp.add_argument("--tau-ms", type=float, help="shortcut for the 5 m hover (hover_transient): motor lag spinning up, ms")
+    sp.add_argument("--tau-down-ms", type=float, help="with --tau-ms: motor lag spinning down, ms (default: as up)")
+    sp.add_argument("--reaction-ms", type=float, help="with --tau-ms: the reaction delay (detection + engagement), ms")
+    sp.add_argument("--strategy", choices=("birotor", "three_rotor"), default="birotor",
+                    help="birotor: the opposite rotor is cut (the paper); three_rotor: it stays free; default birotor")  # fmt: skip
+    sp.add_argument("--during-reaction", choices=("autopilot", "hold"),
+                    help="who flies the reaction delay: the vehicle's autopilot, or the three rotors held at hover (default: as the scenario says)")  # fmt: skip
+    sp.add_argument("--starts", type=int, default=3, help="initial guesses per solve; default 3")
+    sp.add_argument("--horizon-s", type=float, default=2.0, help="from the engagement to the recoverable end, s; default 2")
+    sp.add_argument("--seed", type=seed_arg, default=0, help="seed of the disturbed starts; default 0")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from failsafe import __version__
     from failsafe.control.controllers import REGISTRY
@@ -480,7 +560,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: the failsafe beside this sitl)")  # fmt: skip
     sp.set_defaults(func=cmd_scenario)
     sp = sub.add_parser("min-altitude", help="search the lowest hover altitude from which a loopback failure is survived")
-    sp.add_argument("file", help="a ground-start loopback scenario, e.g. sitl:scenarios/hover_failure.toml")
+    sp.add_argument("file", nargs="?", help="a ground-start loopback scenario, e.g. sitl:scenarios/hover_failure.toml")
+    sp.add_argument("--bound", action="store_true", help="instead: the height below which no controller saves it, from the bound")
+    sp.add_argument("--airframe", help="with --bound: the airframe file (default: the paper's)")
+    sp.add_argument("--tau-ms", help="with --bound: motor lags spinning up, ms, comma-separated")
+    sp.add_argument("--tau-down-ms", type=float, help="with --bound: motor lag spinning down, ms (default: as up)")
+    sp.add_argument("--reaction-ms", help="with --bound: reaction delays, ms, comma-separated")
+    sp.add_argument("--strategy", choices=("birotor", "three_rotor"), default="birotor", help="with --bound; default birotor")
+    sp.add_argument("--during-reaction", choices=("autopilot", "hold"), help="with --bound; default: the vehicle's autopilot")
+    sp.add_argument("--report", help="with --bound: write the table (JSON) here")
     sp.add_argument("--low", type=float, default=0.6, help="lowest altitude to try, m")
     sp.add_argument("--high", type=float, default=5.0, help="highest altitude to try, m")
     sp.add_argument("--tolerance", type=float, default=0.1, help="bisection stops at this bracket width, m")
@@ -501,23 +589,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--readme", help="rewrite the envelope block in this file (e.g. docs/results.md)")
     sp.add_argument("--resolution-ms", type=float, default=5.0, help="grid step in ms; default 5")
     sp.set_defaults(func=cmd_envelope)
-    sp = sub.add_parser("bound", help="search (CMA-ES) the least altitude any torque sequence loses in the failure transient")
-    sp.add_argument("--tau-ms", type=float, required=True, help="motor time constant, spin-up = spin-down, ms")
-    sp.add_argument("--reaction-ms", type=float, required=True, help="reaction delay (detection + engagement), ms")
-    sp.add_argument(
-        "--window-ms", type=float, default=400.0, help="how long from engagement the torque is searched, ms; default 400"
-    )
-    sp.add_argument("--horizon-s", type=float, default=2.5, help="sim time over which the sink is judged, s; default 2.5")
-    sp.add_argument("--generations", type=int, default=300, help="CMA-ES generations; default 300 (about 2 minutes)")
-    sp.add_argument("--seed", type=int, default=1, help="CMA-ES seed; default 1")
-    sp.add_argument(
-        "--sigma",
-        type=float,
-        default=0.3,
-        help="CMA-ES initial step, a fraction of wmax^2; default 0.3 (0.05 searches closer to the loop)",
-    )
-    sp.add_argument("--json", help="write the result (both flights' figures and the best corrections) here")
-    sp.add_argument("--plot", help="write the sink and tilt of both flights as a PNG here")
+    sp = sub.add_parser("bound", help="the least altitude any rotor commands lose in a failure transient (optimal control)")
+    _bound_args(sp)
+    sp.add_argument("--report", required=True, help="write the bound's report (JSON) here")
+    sp.add_argument("--plot", help="write the sink, tilt and rotor speeds of the loop and the bound as a PNG here")
     sp.set_defaults(func=cmd_bound)
     sp = sub.add_parser("montecarlo", help="survival over drawn failure cases, offline (docs/sitl.md, 'Monte Carlo survival')")
     sp.add_argument("--runs", type=int, required=True, help="number of runs")
@@ -534,6 +609,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="K",
         help="also fly K of the drawn cases with the real processes (sitl run + failsafe run + relay); agreement table in the report",
+    )
+    sp.add_argument(
+        "--bound",
+        type=int,
+        default=0,
+        metavar="K",
+        help="solve the optimal-control bound for K of the drawn cases: which were survivable, and the loop's survival of those",
     )
     sp.set_defaults(func=cmd_montecarlo)
 

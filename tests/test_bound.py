@@ -1,48 +1,178 @@
-"""sitl.analysis.bound: the search's corrected controller is the shipped loop at zero correction."""
+"""sitl.analysis.ocp and sitl.analysis.bound: the optimal-control bound on the failure transient.
+
+The problem's model is cross-checked against the project's physics kernel, its rotor-rate
+bounds against the command set, and its optimum against a re-simulation in the physics."""
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from sitl.analysis.bound import fly, transient_scenario
-from sitl.harness.offline import run_offline
+pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
+
+from failsafe.model.airframe import load_airframe  # noqa: E402
+from failsafe.model.resources import data_file  # noqa: E402
+from sitl.analysis import ocp  # noqa: E402
+from sitl.analysis.bound import bound, hover_scenario, resimulate, with_reaction  # noqa: E402
+from sitl.model.physics import N_STATE, X_MOTOR, X_QUAT, Environment, Plant, State, derivative  # noqa: E402
+
+PAPER = load_airframe(data_file("failsafe", "airframes", "paper.toml"))
+LAGGED = dataclasses.replace(PAPER, motor_time_constant_up_s=0.03, motor_time_constant_down_s=0.05)
 
 
-def test_zero_correction_flies_exactly_the_shipped_loop():
-    sc = transient_scenario(0.03, 0.03)
-    plain, rec_plain = run_offline(sc, stop_at_s=2.0)
-    _, hooked, rec_hooked, _ = fly(sc, np.zeros(40), 2.0)
-    assert hooked["max_altitude_loss_m"] == plain["max_altitude_loss_m"]
-    assert_allclose(np.array(rec_hooked.pos_ned_m), np.array(rec_plain.pos_ned_m), rtol=0, atol=0)
+def _hover_x0(af=LAGGED) -> tuple[float, ...]:
+    x = np.zeros(N_STATE)
+    x[2] = -5.0
+    x[X_QUAT] = 1.0
+    x[X_MOTOR : X_MOTOR + 4] = af.hover_motor_speed_quad_rad_s
+    x[X_MOTOR + 1] = 0.0  # motor 2 lost
+    return tuple(x)
 
 
-def test_stop_at_ends_the_flight_at_that_sim_time():
-    rep, rec = run_offline(transient_scenario(0.03, 0.03), stop_at_s=1.0)
-    assert rep["outcome"] == "timeout"
-    assert rec.t_s[-1] == pytest.approx(0.99)
+def _problem(**kw) -> ocp.Problem:
+    base = dict(airframe=LAGGED, failed_motor=2, strategy="birotor", x0=_hover_x0(), down0_m=-5.0)
+    base.update(kw)
+    return ocp.Problem(**base)
 
 
-@pytest.mark.parametrize("d", [0.2, -0.2, 0.9, -2.0])
-def test_a_correction_moves_torque_between_the_running_rotors(d):
-    """The first engaged command, corrected by d, against the shipped loop's own first command."""
-    sc = transient_scenario(0.03, 0.03)
-    k = 3  # the first birotor period: the reaction delay is 3 control periods
-    _, plain, _ = fly(sc, np.zeros(1), 0.1)[1:]
-    _, rec, _ = fly(sc, np.array([d]), 0.1)[1:]
-    af = sc.load_airframe()
-    b = af.birotor(sc.failed_motor)
-    wmax = af.motor_speed_max_rad_s
-    ip, im = b.plus_motor - 1, b.minus_motor - 1
-    assert rec.motor_cmd_rad_s[k - 1] == plain.motor_cmd_rad_s[k - 1]  # the autopilot's last period: untouched
-    w0, w1 = plain.motor_cmd_rad_s[k], rec.motor_cmd_rad_s[k]
-    cp, cm = (w0[ip] / wmax) ** 2 + d, (w0[im] / wmax) ** 2 - d
-    shift = max(cp, cm) - 1.0 if max(cp, cm) > 1.0 else min(cp, cm, 0.0)
-    want = [min(max(cp - shift, 0.0), 1.0), min(max(cm - shift, 0.0), 1.0)]
-    assert_allclose([(w1[ip] / wmax) ** 2, (w1[im] / wmax) ** 2], want, atol=1e-12)
-    assert max(want) == pytest.approx(1.0) or abs(d) < 0.5  # a large correction pins one rotor at the limit
-    assert all(0.0 <= v <= wmax for v in w1)
-    # the loop's first command is the full differential (one rotor at wmax, the other off):
-    # a correction that adds to it changes nothing, one against it moves torque back
-    assert (w1 == w0) == (d * (w0[ip] - w0[im]) > 0)
+@pytest.mark.parametrize("gyroscopics", ["physical", "paper"])
+@pytest.mark.parametrize("seed", range(4))
+def test_the_problem_s_model_is_the_physics_kernel(gyroscopics, seed):
+    """CasADi's model (1) against the numba kernel, on drawn states and rotor rates in the command set:
+    a rate r is the command c = w + tau r, tau by direction."""
+    ca = pytest.importorskip("casadi")
+    rng = np.random.default_rng(seed)
+    env = Environment(wind_ned_m_s=(3.0, -1.0, 0.5), linear_drag_n_s_m=0.2)
+    pr = _problem(gyroscopics=gyroscopics, wind_ned_m_s=env.wind_ned_m_s, linear_drag_n_s_m=env.linear_drag_n_s_m)
+    f = ocp._dynamics(ca, pr)
+    q = rng.normal(size=4)
+    w = rng.uniform(50.0, 600.0, 4)
+    st = State(rng.normal(size=3), rng.normal(size=3) * 3, q / np.linalg.norm(q), rng.normal(size=3) * 8, w)
+    lo = -w / LAGGED.motor_time_constant_down_s
+    hi = (LAGGED.motor_speed_max_rad_s - w) / LAGGED.motor_time_constant_up_s
+    rate = rng.uniform(lo, hi)
+    cmd = w + np.where(rate > 0, LAGGED.motor_time_constant_up_s, LAGGED.motor_time_constant_down_s) * rate
+    want = derivative(st, cmd, LAGGED, gyroscopics=gyroscopics, env=env).to_vector()
+    got = np.asarray(f(st.to_vector(), rate)).ravel()
+    assert_allclose(got, want, rtol=1e-10, atol=1e-9)
+
+
+@pytest.mark.parametrize("w", [0.0, 100.0, 404.0, 630.0])
+def test_the_rate_bounds_are_the_commands_0_and_wmax(w):
+    st = State.at_rest(motor_speed_rad_s=(w,) * 4)
+    wmax = LAGGED.motor_speed_max_rad_s
+    d_lo = derivative(st, [0.0] * 4, LAGGED).motor_speed_rad_s
+    d_hi = derivative(st, [wmax] * 4, LAGGED).motor_speed_rad_s
+    assert_allclose(d_lo, -w / LAGGED.motor_time_constant_down_s)
+    assert_allclose(d_hi, (wmax - w) / LAGGED.motor_time_constant_up_s)
+
+
+def test_the_commands_pass_the_plant_s_rotors_through_the_optimum_s_nodes():
+    """commands_for inverts the plant's RK4 rotor step: a feasible ramp of the free rotors is met
+    at every node, and the fixed rotors coast on a zero command."""
+    pr = _problem(horizon_s=0.1, fine_window_s=0.05)
+    t = pr.node_times_s
+    x = np.tile(np.asarray(pr.x0), (len(t), 1))
+    x[:, X_MOTOR] = 404.0 + 1500.0 * t  # motor 1 up, motor 3 down (both within their rate bounds)
+    x[:, X_MOTOR + 2] = 404.0 - 2000.0 * t
+    sol = ocp.Solution(t, x, np.zeros((len(t) - 1, 4)), 0.0, "test", True, 0, 0)
+    cmds = ocp.commands_for(pr, sol, 0.001)
+    plant = Plant(pr.airframe, State.from_vector(np.asarray(pr.x0)), dt_s=0.001)
+    ws = []
+    for c in cmds:
+        plant.advance(c, 1)
+        ws.append(plant.x[X_MOTOR : X_MOTOR + 4].copy())
+    ws = np.array(ws)
+    idx = np.round(t[1:] / 0.001).astype(int) - 1
+    assert_allclose(ws[idx, 0], x[1:, X_MOTOR], atol=1e-9)
+    assert_allclose(ws[idx, 2], x[1:, X_MOTOR + 2], atol=1e-9)
+    assert np.all(cmds[:, [1, 3]] == 0.0)  # the failed rotor and the opposite one (birotor) are cut
+    assert_allclose(ws[-1, 3], pr.x0[X_MOTOR + 3] * ocp.rk4_factor(0.001, 0.05) ** len(cmds), rtol=1e-12)
+
+
+def test_the_nodes_are_fine_in_the_capture_then_at_the_control_period():
+    t = _problem(horizon_s=1.0, fine_interval_s=0.002, fine_window_s=0.4, interval_s=0.01).node_times_s
+    assert_allclose(np.diff(t)[:200], 0.002)
+    assert_allclose(np.diff(t)[200:], 0.01)
+    assert t[-1] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"strategy": "quad"}, r"strategy = 'quad' is not known \(allowed: birotor, three_rotor\)"),
+        ({"airframe": PAPER}, r"motor_time_constant_up_s = 0.0, motor_time_constant_down_s = 0.0: allowed > 0 s"),
+        ({"x0": (0.0,) * 3}, r"x0 has 3 entries \(allowed: 17\)"),
+        ({"horizon_s": 20.0}, r"horizon_s = 20.0: allowed 0.1-10 s"),
+        ({"interval_s": 0.1}, r"interval_s = 0.1: allowed 0.001-0.05 s"),
+        ({"fine_interval_s": 0.02}, r"fine_interval_s = 0.02: allowed 0.001 s to interval_s = 0.01 s"),
+        ({"fine_window_s": 3.0}, r"fine_window_s = 3.0: allowed 0 to horizon_s = 2.0 s"),
+        ({"gyroscopics": "none"}, r"gyroscopics = 'none': allowed physical, paper"),
+    ],
+)
+def test_a_bad_problem_is_refused_by_name(kw, match):
+    with pytest.raises(ValueError, match=match):
+        _problem(**kw)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((0.0, 0.03), r"tau_s = 0.0: allowed \(0, 0.5\] s"),
+        ((0.03, 0.9), r"reaction_s = 0.9: allowed 0-0.5 s"),
+        ((0.03, 0.03, 0.7), r"tau_down_s = 0.7: allowed \(0, 0.5\] s"),
+    ],
+)
+def test_the_hover_shortcut_refuses_out_of_range_values(args, match):
+    with pytest.raises(ValueError, match=match):
+        hover_scenario(*args)
+
+
+@pytest.mark.slow
+def test_the_30_30_bound_with_the_rotors_held_meets_the_issue_s_optimum():
+    """Issue 19's independent optimum at 30 ms lag, 30 ms reaction held: 0.61 m; the bound is within
+    0.02 m of it, ends recoverable, and its commands flown in the physics lose the same."""
+    sc = with_reaction(hover_scenario(0.03, 0.03), "hold")
+    r = bound(sc, "birotor", starts=1, horizon_s=1.5, progress=lambda *a: None)
+    assert r["recoverable"], r["terminal_slack"]
+    assert r["bound_altitude_loss_m"] <= 0.63, r["bound_altitude_loss_m"]  # 0.620 measured
+    assert abs(r["resimulated_altitude_loss_m"] - r["bound_altitude_loss_m"]) < 0.002
+    t = r["resimulated_terminal"]
+    assert t["tilt_deg"] <= 15.1 and t["down_speed_m_s"] <= 0.01 and t["axis_rate_rad_s"] <= 1.01
+    assert r["loop_altitude_loss_m"] > r["bound_altitude_loss_m"]  # a bound: the loop cannot beat it
+
+
+@pytest.mark.slow
+def test_the_bound_does_not_move_with_the_horizon():
+    """The terminal condition makes the answer the transient's, not the horizon's: 1.5 s and 2.5 s
+    agree within 5 mm (on the 10 ms grid, to keep the test short)."""
+    sc = with_reaction(hover_scenario(0.03, 0.03), "hold")
+    losses = [
+        bound(sc, starts=1, horizon_s=h, fine_interval_s=0.01, progress=lambda *a: None)["bound_altitude_loss_m"]
+        for h in (1.5, 2.5)
+    ]
+    assert abs(losses[0] - losses[1]) < 0.005, losses
+
+
+@pytest.mark.slow
+def test_a_transient_that_cannot_recover_within_the_horizon_is_said_to_be_so():
+    """50 ms lag and reaction: within 0.6 s no command sequence stops the fall, and the report says
+    so instead of calling the deepest point so far a bound."""
+    sc = with_reaction(hover_scenario(0.05, 0.05), "hold")
+    r = bound(sc, starts=1, horizon_s=0.6, fine_interval_s=0.01, progress=lambda *a: None)
+    assert not r["recoverable"] and max(r["terminal_slack"]) > 1e-3
+
+
+def test_resimulate_flies_from_the_engagement_state():
+    pr = _problem(horizon_s=0.1, fine_window_s=0.0)
+    t = pr.node_times_s
+    x = np.tile(np.asarray(pr.x0), (len(t), 1))
+    sol = ocp.Solution(t, x, np.zeros((len(t) - 1, 4)), 0.0, "test", True, 0, 0)
+    rt, rx = resimulate(pr, sol, hover_scenario(0.03, 0.03))
+    assert rt[0] == pytest.approx(0.001) and rt[-1] == pytest.approx(0.1)
+    assert rx[-1, 2] > pr.x0[2]  # two rotors at the quad's hover speed: it sinks
+    assert math.isfinite(rx[-1, 2])

@@ -175,10 +175,14 @@ REGISTRY = [
     Entry("sitl relay", ("tests/test_relay.py::test_sitl_relay_command",)),
     Entry("sitl table", ("tests/test_readme_commands.py::test_sitl_table_rewrites_the_results_block",)),
     Entry("sitl envelope", ("tests/test_readme_commands.py::test_sitl_envelope_rewrites_the_results_block",)),
-    Entry("sitl bound", ("tests/test_readme_commands.py::test_sitl_bound_searches_and_reports",)),
+    Entry("sitl bound", ("tests/test_readme_commands.py::test_sitl_bound_solves_and_reports",)),
     Entry(
-        "sitl montecarlo", ("tests/test_montecarlo.py::test_cli_writes_report_plots_and_rejects_bad_runs",), without=("--dask",)
+        "sitl montecarlo",
+        ("tests/test_montecarlo.py::test_cli_writes_report_plots_and_rejects_bad_runs",),
+        without=("--dask", "--bound"),
     ),
+    Entry("sitl montecarlo", ("tests/test_montecarlo.py::test_cli_bound_says_which_cases_were_survivable",), needs=("--bound",)),
+    Entry("sitl min-altitude", ("tests/test_readme_commands.py::test_sitl_min_altitude_from_the_bound",), needs=("--bound",)),
     # the firmware backends without the firmware: the servers our physics runs as
     Entry(
         "sitl ardupilot-json",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -193,3 +194,30 @@ def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     # the offline part does not depend on --loopback
     plain = campaign(1, 1, jobs=1, progress=False)
     assert json.dumps(build_report(plain, 1, data["failed_cases"]), sort_keys=True) == json.dumps(data, sort_keys=True)
+
+
+@pytest.mark.slow
+def test_cli_bound_says_which_cases_were_survivable(tmp_path):
+    """`sitl montecarlo --bound K` (docs/sitl.md): the bound of one drawn case, classified, in the
+    report's bound section, with the loop's survival of the survivable cases (about 30 s)."""
+    pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
+    report = tmp_path / "mc" / "report.json"
+    r = subprocess.run(
+        [str(SITL), "montecarlo", "--runs", "2", "--seed", "2026", "--jobs", "1", "--bound", "1", "--report", str(report)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"^bound: \d of 1 solved cases were survivable", r.stdout, re.M), r.stdout
+    b = json.loads(report.read_text())["bound"]
+    (case,) = b["cases_detail"]
+    assert case["index"] == 0 and case["error"] == "" and case["solve_status"] == "Solve_Succeeded"
+    assert b["survivable"] + b["not_survivable"] + b["errors"] == 1
+    assert case["survivable"] == (case["recoverable"] and case["clearance_m"] > 0.0)
+    assert abs(case["resimulated_altitude_loss_m"] - case["bound_altitude_loss_m"]) < 0.01
+    assert case["bound_altitude_loss_m"] <= case["loop_altitude_loss_m"] + 1e-6
+    bad = subprocess.run(
+        [str(SITL), "montecarlo", "--runs", "2", "--bound", "3", "--report", str(report)], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "bound = 3 is out of range (allowed: 0..2 (at most --runs))" in bad.stderr, bad.stderr

@@ -217,40 +217,77 @@ def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_
     assert bad.returncode == 2 and "--motors = '1,5'" in bad.stderr and "allowed: motors 1-4" in bad.stderr, bad.stderr
 
 
-def test_sitl_bound_searches_and_reports(tmp_path):
-    """`sitl bound` (docs/results.md, "How close to the best"): a short search, its JSON and its plot."""
+@pytest.mark.slow
+def test_sitl_bound_solves_and_reports(tmp_path):
+    """`sitl bound` (docs/results.md, "How close to the best"): one start of the 30/30 hover with the
+    rotors held, its summary, its JSON and its plot (about 20 s)."""
+    pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
     out = tmp_path / "bound.json"
     png = tmp_path / "bound.png"
     r = run(
-        str(BIN / "sitl"), "bound", "--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "200",
-        "--generations", "2", "--json", str(out), "--plot", str(png), timeout=300,
+        str(BIN / "sitl"), "bound", "--tau-ms", "30", "--reaction-ms", "30", "--during-reaction", "hold",
+        "--starts", "1", "--horizon-s", "1.5", "--report", str(out), "--plot", str(png), timeout=300,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
-    assert re.search(r"^shipped loop: landed, 0\.9\d\d m of altitude lost", r.stdout, re.M), r.stdout
-    assert re.search(r"^best found: +\w+, \d\.\d{3} m of altitude lost", r.stdout, re.M), r.stdout
+    assert re.search(r"^bound: +0\.6[0-2]\d m of altitude lost \(recoverable at 1\.5 s", r.stdout, re.M), r.stdout
+    assert re.search(r"^re-simulated: 0\.6[0-2]\d m in the project's physics", r.stdout, re.M), r.stdout
+    assert re.search(r"^shipped loop: 1\.\d{3} m over the same window, landed", r.stdout, re.M), r.stdout
     res = json.loads(out.read_text())
-    assert res["generations"] == 2 and len(res["best_corrections"]) == 20
-    assert res["best"]["cost_m"] <= res["shipped"]["cost_m"]  # the shipped loop is a candidate, never lost
+    assert res["strategy"] == "birotor" and res["during_reaction"] == "hold" and res["recoverable"] is True
+    for key in ("bound_altitude_loss_m", "resimulated_altitude_loss_m", "loop_altitude_loss_m"):
+        assert 0.0 < res[key] < 2.0, (key, res[key])
+    assert len(res["starts"]) == 1 and res["starts"][0]["status"] == "Solve_Succeeded"
     assert png.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_sitl_min_altitude_from_the_bound(tmp_path):
+    """`sitl min-altitude --bound` (docs/sitl.md): the height below which no controller saves the paper's
+    airframe at 30 ms lag and 30 ms reaction, with the rotors held (about 30 s)."""
+    pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
+    out = tmp_path / "min.json"
+    r = run(
+        str(BIN / "sitl"), "min-altitude", "--bound", "--tau-ms", "30", "--reaction-ms", "30", "--during-reaction", "hold",
+        "--report", str(out), timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = re.search(r"lag 30 ms, reaction 30 ms: no controller saves it below (\d\.\d\d) m \(bound (\d\.\d{3}) m lost", r.stdout)
+    assert m, r.stdout
+    (row,) = json.loads(out.read_text())["min_altitude"]
+    assert float(m.group(1)) == pytest.approx(row["min_altitude_m"], abs=0.005)
+    assert row["min_altitude_m"] == pytest.approx(row["bound_altitude_loss_m"] + 0.10)  # the paper airframe's gear
+    assert 0.55 < row["bound_altitude_loss_m"] < 0.63  # 0.612 m measured
+    bad = run(str(BIN / "sitl"), "min-altitude", "--bound", "--tau-ms", "30,x", "--reaction-ms", "30")
+    assert bad.returncode == 2 and "tau_ms = '30,x' is not a list of numbers" in bad.stderr, bad.stderr
+    bad = run(str(BIN / "sitl"), "min-altitude", "--bound", "--reaction-ms", "30")
+    assert bad.returncode == 2 and "tau_ms = None is missing (with --bound)" in bad.stderr, bad.stderr
 
 
 @pytest.mark.parametrize(
     "flags, match",
     [
-        (["--tau-ms", "30", "--reaction-ms", "0"], r"reaction_s = 0\.0: allowed \(0, 0\.5\] s"),
-        (["--tau-ms", "900", "--reaction-ms", "30"], r"tau_s = 0\.9: allowed 0-0\.5 s"),
+        (["--tau-ms", "30"], r"tau_ms/reaction_ms = None are missing \(allowed: a SCENARIO file, or --tau-ms and --reaction-ms"),
+        (["--tau-ms", "900", "--reaction-ms", "30"], r"tau_s = 0\.9: allowed \(0, 0\.5\] s"),
+        (["--tau-ms", "30", "--reaction-ms", "600"], r"reaction_s = 0\.6: allowed 0-0\.5 s"),
+        (["--tau-ms", "30", "--reaction-ms", "30", "--starts", "0"], r"starts = 0 is out of range \(allowed: 1\.\.20\)"),
         (
-            ["--tau-ms", "30", "--reaction-ms", "30", "--window-ms", "2000"],
-            r"window_s = 2\.0: allowed 0\.01 s to horizon_s - 1 s = 1\.5 s",
+            ["--tau-ms", "30", "--reaction-ms", "30", "--horizon-s", "9"],
+            r"horizon_s = 9\.0 is out of range \(allowed: 0\.5\.\.5 s\)",
         ),
-        (["--tau-ms", "30", "--reaction-ms", "30", "--generations", "0"], r"generations = 0: allowed >= 1"),
-        (["--tau-ms", "30", "--reaction-ms", "30", "--sigma", "0"], r"sigma = 0\.0: allowed \(0, 1\]"),
+        (
+            ["sitl:scenarios/hover_transient.toml", "--tau-ms", "30"],
+            r"tau_ms = 30\.0 is given with a SCENARIO file \(allowed: either SCENARIO or the shortcuts\)",
+        ),
+        (["sitl:scenarios/hover_transient.toml"], r"motor lag 0(\.0)? s up.*allowed > 0 s"),
+        (["--tau-ms", "30", "--reaction-ms", "30", "--strategy", "quad"], r"invalid choice: 'quad'"),
     ],
 )
-def test_sitl_bound_refuses_out_of_range_flags(flags, match):
-    r = run(str(BIN / "sitl"), "bound", *flags)
+def test_sitl_bound_refuses_bad_input_by_name(tmp_path, flags, match):
+    pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
+    r = run(str(BIN / "sitl"), "bound", *flags, "--report", str(tmp_path / "r.json"))
     assert r.returncode == 2, r.stdout + r.stderr
     assert re.search(match, r.stderr), r.stderr
+    assert not (tmp_path / "r.json").exists()
 
 
 def test_the_install_leaves_the_mavlink_dialect_compiled():

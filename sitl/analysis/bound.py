@@ -1,24 +1,22 @@
-"""How small can the failure transient's altitude loss be?  A numerical search (issue 8).
+"""``sitl bound``: the least altitude any rotor commands can lose in a failure transient (issue 19).
 
-``sitl bound`` flies ``hover_transient`` offline (5 m hover, motor 2 of the '+' frame fails,
-the vehicle's own autopilot flies three motors for the reaction delay, then the birotor
-engages; physical gyroscopics) and searches, with CMA-ES, for the correction to the
-birotor's pitch-torque command over the first ``window`` of the transient that loses the
-least altitude.  The default controller keeps running underneath, so a correction of zero
-is exactly the shipped loop, and after the window the loop alone flies.
+A scenario gives the airframe, the start state, the motor lag and the reaction delay.  The
+offline runner flies it with the shipped loop (the reaction phase included, flown as the
+scenario says: the vehicle's own autopilot, or the three rotors held at their hover command).
+From the plant's state at the engagement, :mod:`sitl.analysis.ocp` then solves for the rotor
+commands that lose the least altitude and end recoverable; the optimum's commands are flown
+again in the project's own physics (:class:`sitl.model.physics.Plant`, 1 ms RK4), and the
+report gives all three numbers:
 
-The correction moves torque between the two running rotors: ``w+^2 += d wmax^2``,
-``w-^2 -= d wmax^2``, then shifted into ``[0, wmax^2]`` (the rotor at the limit stays there,
-so the thrust is the most the torque leaves).  The search knows the plant exactly (no
-noise, no wind, the true lag), so what it finds is better than any causal controller can
-do on the same flight; it is not a proof of optimality (a local search over one family of
-command sequences), but when its best still misses a target, no controller of that family
-meets it.
+- ``bound_altitude_loss_m``: the optimum's deepest point below the altitude at the failure,
+  the reaction phase included;
+- ``resimulated_altitude_loss_m``: the same for its commands flown in the physics;
+- ``loop_altitude_loss_m``: the shipped loop's, over the same window (the failure to the end of
+  the horizon).
 
-The cost is the deepest sink below the plan over ``horizon``, plus 5 m when the vehicle
-touches the ground within it, plus 0.05 m per degree of tilt above 10 deg in its last
-second (a fall arrested only by tilting away does not count).  The best sequence found is
-then flown again to touchdown and reported.
+Each solve starts from several guesses (the shipped loop's own flight, a level hover, and the
+loop's flight with its rotor speeds disturbed); the report lists every start and their spread.
+The bound holds for the mean wind; gusts and sensor noise are not in it.
 """
 
 from __future__ import annotations
@@ -30,176 +28,294 @@ from pathlib import Path
 
 import numpy as np
 
-from failsafe.model.resources import data_file
-from failsafe.model.rotation import tilt_deg
-from sitl.harness.offline import run_offline
+from failsafe.model.resources import data_file, resolve
+from sitl.analysis import ocp
+from sitl.harness.offline import plant_airframe, run_offline
 from sitl.harness.scenario import ActuationSpec, Scenario, load_scenario
+from sitl.model.physics import X_MOTOR, X_POS, X_QUAT, Plant, State
 
 SCENARIO = data_file("sitl", "scenarios", "hover_transient.toml")
-TOUCH_PENALTY_M = 5.0  # m added to the cost when the vehicle reaches the ground within the horizon
-TILT_PENALTY_M_PER_DEG = 0.05  # m per degree of tilt above LATE_TILT_FREE_DEG in the horizon's last second
-LATE_TILT_FREE_DEG = 10.0
+DURING_REACTION = ("autopilot", "hold")
+RESIM_DT_S = 0.001  # s, the physics step the optimum is flown again with
 
 
-class Corrected:
-    """The scenario's controller with an additive torque correction per control period from
-    engagement (``corrections[i]``, a fraction of ``wmax^2`` moved from one rotor to the other)."""
-
-    def __init__(self, inner, corrections, late_from_s: float):
-        self.inner = inner
-        self.corrections = tuple(float(c) for c in corrections)
-        self.late_from_s = late_from_s
-        self.t0_s: float | None = None
-        self.late_tilt_deg = 0.0
-        b = inner.birotor
-        self._ip, self._im = b.plus_motor - 1, b.minus_motor - 1
-        self._wmax2 = inner.airframe.motor_speed_max_rad_s**2
-        self._dt_s = inner.dt_s
-
-    def update(self, t_s, state, setpoint):
-        out = self.inner.update(t_s, state, setpoint)
-        if self.t0_s is None:
-            self.t0_s = t_s
-        if t_s >= self.late_from_s:
-            self.late_tilt_deg = max(self.late_tilt_deg, tilt_deg(state.quat_wxyz))
-        i = int(round((t_s - self.t0_s) / self._dt_s))
-        if i >= len(self.corrections) or self.corrections[i] == 0.0:
-            return out
-        w = list(out.motor_speed_cmd_rad_s)
-        cp = w[self._ip] ** 2 / self._wmax2 + self.corrections[i]
-        cm = w[self._im] ** 2 / self._wmax2 - self.corrections[i]
-        shift = max(cp, cm) - 1.0 if max(cp, cm) > 1.0 else min(min(cp, cm), 0.0)
-        cp, cm = min(max(cp - shift, 0.0), 1.0), min(max(cm - shift, 0.0), 1.0)
-        w[self._ip], w[self._im] = (
-            self.inner.airframe.motor_speed_max_rad_s * math.sqrt(cp),
-            self.inner.airframe.motor_speed_max_rad_s * math.sqrt(cm),
-        )
-        return dataclasses.replace(out, motor_speed_cmd_rad_s=tuple(w), saturated=True)
-
-
-def transient_scenario(tau_s: float, reaction_s: float, scenario: Path = SCENARIO) -> Scenario:
+def hover_scenario(tau_s: float, reaction_s: float, tau_down_s: float | None = None, scenario: Path = SCENARIO) -> Scenario:
+    """The 5 m hover failure (``hover_transient``) with this motor lag and reaction delay."""
+    if not 0.0 < tau_s <= 0.5:
+        raise ValueError(f"tau_s = {tau_s}: allowed (0, 0.5] s (the bound models the rotor lag)")
+    if tau_down_s is not None and not 0.0 < tau_down_s <= 0.5:
+        raise ValueError(f"tau_down_s = {tau_down_s}: allowed (0, 0.5] s")
+    if not 0.0 <= reaction_s <= 0.5:
+        raise ValueError(f"reaction_s = {reaction_s}: allowed 0-0.5 s")
     base = load_scenario(scenario)
-    ac = ActuationSpec(motor_time_constant_up_s=tau_s)  # spin-down = spin-up, as `sitl envelope`
+    ac = ActuationSpec(motor_time_constant_up_s=tau_s, motor_time_constant_down_s=tau_down_s)
     return dataclasses.replace(base, actuation=ac, start=dataclasses.replace(base.start, reaction_delay_s=reaction_s))
 
 
-def fly(sc: Scenario, corrections, horizon_s: float | None):
-    """Fly with the corrections; return (cost, report, record, late tilt)."""
-    held = {}
-
-    def hook(ctrl):
-        late_from_s = (horizon_s - 1.0) if horizon_s is not None else math.inf  # sim time; the failure is at 0
-        held["c"] = Corrected(ctrl, corrections, late_from_s)
-        return held["c"]
-
-    report, record = run_offline(sc, controller_hook=hook, stop_at_s=horizon_s)
-    touched = report["outcome"] in ("landed", "crashed", "diverged")
-    tilt = held["c"].late_tilt_deg
-    cost = report["max_altitude_loss_m"] + (TOUCH_PENALTY_M if touched else 0.0)
-    cost += TILT_PENALTY_M_PER_DEG * max(0.0, tilt - LATE_TILT_FREE_DEG)
-    return cost, report, record, tilt
+def with_reaction(sc: Scenario, during_reaction: str | None) -> Scenario:
+    """``sc`` with who flies the reaction delay replaced (None: as the scenario says)."""
+    if during_reaction is None:
+        return sc
+    if during_reaction not in DURING_REACTION:
+        raise ValueError(f"during_reaction = {during_reaction!r}: allowed {', '.join(DURING_REACTION)}")
+    return dataclasses.replace(sc, start=dataclasses.replace(sc.start, reaction=during_reaction))
 
 
-def search(
-    tau_s: float,
-    reaction_s: float,
-    window_s: float = 0.4,
-    horizon_s: float = 2.5,
-    generations: int = 300,
-    seed: int = 1,
-    sigma: float = 0.3,
+def fly_loop(sc: Scenario) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The shipped loop flown offline to touchdown: its report, and the plant's state vector at
+    every control period in the air (times from the failure)."""
+    ts, xs = [], []
+
+    def observe(t_s, x):
+        ts.append(t_s)
+        xs.append(x)
+
+    report, _ = run_offline(sc, observe=observe)
+    return report, np.array(ts), np.array(xs)
+
+
+def deepest_below(down0_m: float, downs) -> float:
+    """The deepest point of ``downs`` (NED, m) below ``down0_m``; 0 if none is below."""
+    return max(0.0, float(np.max(downs)) - down0_m)
+
+
+def resimulate(pr: ocp.Problem, sol: ocp.Solution, sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """The optimum's commands flown in the project's physics from the engagement: times from the
+    engagement and the state after every step."""
+    cmds = ocp.commands_for(pr, sol, RESIM_DT_S)
+    plant = Plant(
+        pr.airframe,
+        State.from_vector(np.asarray(pr.x0)),
+        gyroscopics=sc.gyroscopics,
+        env=sc.wind.environment(None),
+        dt_s=RESIM_DT_S,
+    )
+    xs = np.empty((len(cmds), len(pr.x0)))
+    for k, c in enumerate(cmds):
+        plant.advance(c, 1)
+        xs[k] = plant.x
+    return np.arange(1, len(cmds) + 1) * RESIM_DT_S, xs
+
+
+def guesses(pr: ocp.Problem, loop_t_s, loop_x, starts: int, seed: int, first=None) -> list:
+    """The starts: ``first`` if given, the shipped loop's flight, then that flight with its rotor
+    speeds disturbed by 10 % of w_max, and from the fourth on a level hover and more disturbed
+    flights.  For three rotors the second start keeps the opposite rotor at its speed at the
+    engagement (the loop cuts it)."""
+    if starts < 1:
+        raise ValueError(f"starts = {starts}: allowed >= 1")
+    rng = np.random.default_rng(seed)
+    loop = ocp.guess_from(pr, loop_t_s, loop_x)
+    out = [first] if first is not None else []
+    out.append(loop)
+    if pr.strategy == "three_rotor":
+        x = loop[0].copy()
+        x[:, X_MOTOR + pr.opposite_motor - 1] = pr.x0[X_MOTOR + pr.opposite_motor - 1]
+        out.append((x, ocp.accelerations(pr, x)))
+    while len(out) < starts:
+        out.append(ocp.hover_guess(pr) if len(out) == 3 else ocp.perturbed(pr, loop, rng, 0.1))
+    return out[:starts]
+
+
+def bound(
+    sc: Scenario,
+    strategy: str = "birotor",
+    starts: int = 3,
+    horizon_s: float = 2.0,
+    seed: int = 0,
+    fine_interval_s: float = 0.001,
+    fine_window_s: float = 0.5,
+    interval_s: float = 0.01,
     progress=print,
 ) -> dict:
-    try:
-        import cma
-    except ImportError as exc:  # an extra, not a daemon dependency
-        raise RuntimeError("sitl bound needs the 'cma' package: .venv/bin/pip install -e '.[analysis]'") from exc
-    if not 0.0 <= tau_s <= 0.5:
-        raise ValueError(f"tau_s = {tau_s}: allowed 0-0.5 s")
-    if not 0.0 < reaction_s <= 0.5:
-        raise ValueError(f"reaction_s = {reaction_s}: allowed (0, 0.5] s (at 0 there is no transient)")
-    if not 0.01 <= window_s <= horizon_s - 1.0:
-        raise ValueError(f"window_s = {window_s}: allowed 0.01 s to horizon_s - 1 s = {horizon_s - 1.0:g} s")
-    if not 0.0 < sigma <= 1.0:
-        raise ValueError(f"sigma = {sigma}: allowed (0, 1] (a fraction of wmax^2)")
-    if generations < 1:
-        raise ValueError(f"generations = {generations}: allowed >= 1")
-    sc = transient_scenario(tau_s, reaction_s)
-    n = int(round(window_s / sc.control_period_s))
+    """Solve the bound for ``sc``; the report dict (``_`` keys hold arrays for the plot)."""
+    if strategy not in ocp.STRATEGIES:
+        raise ValueError(f"strategy = {strategy!r}: allowed {', '.join(ocp.STRATEGIES)}")
     wall0 = time.perf_counter()
-    base_cost, base_rep, _, base_tilt = fly(sc, np.zeros(n), horizon_s)
-    progress(f"shipped loop alone: cost {base_cost:.3f} m (altitude lost {base_rep['max_altitude_loss_m']:.3f} m)")
-    best_x, best_cost = np.zeros(n), base_cost
-    es = cma.CMAEvolutionStrategy(
-        np.zeros(n), sigma, {"bounds": [-1.0, 1.0], "seed": seed, "verbose": -9, "maxiter": generations}
+    af = plant_airframe(sc.load_airframe(), sc)
+    if not (af.motor_time_constant_up_s > 0.0 and af.motor_time_constant_down_s > 0.0):
+        raise ValueError(
+            f"{sc.name}: motor lag {af.motor_time_constant_up_s} s up, {af.motor_time_constant_down_s} s down: "
+            "allowed > 0 s (set [actuation] motor_time_constant_up_s; the bound models the rotor lag)"
+        )
+    report, lt, lx = fly_loop(sc)
+    reaction_s = sc.start.reaction_delay_s
+    k0 = int(round(reaction_s / sc.control_period_s))
+    if k0 >= len(lt):
+        raise ValueError(f"{sc.name}: the vehicle reached the ground before the engagement at {reaction_s} s")
+    down0 = float(lx[0, X_POS + 2])
+    pre_loss = deepest_below(down0, lx[: k0 + 1, X_POS + 2])
+    pr = ocp.Problem(
+        af,
+        sc.failed_motor,
+        strategy,
+        tuple(float(v) for v in lx[k0]),
+        down0,
+        horizon_s=horizon_s,
+        interval_s=interval_s,
+        fine_interval_s=fine_interval_s,
+        fine_window_s=min(fine_window_s, horizon_s),
+        gyroscopics=sc.gyroscopics,
+        wind_ned_m_s=tuple(sc.wind.wind_ned_m_s),
+        linear_drag_n_s_m=sc.wind.linear_drag_n_s_m,
     )
-    rollouts = 1
-    while not es.stop():
-        xs = es.ask()
-        costs = [fly(sc, x, horizon_s)[0] for x in xs]
-        rollouts += len(xs)
-        es.tell(xs, costs)
-        i = int(np.argmin(costs))
-        if costs[i] < best_cost:
-            best_cost, best_x = costs[i], np.array(xs[i])
-        if es.countiter % 10 == 0 or es.countiter == generations:
-            el = time.perf_counter() - wall0
-            eta = el / es.countiter * (generations - es.countiter)
-            progress(
-                f"  generation {es.countiter}/{generations}: best cost {best_cost:.3f} m ({rollouts} flights, {el:.0f} s, ETA {eta:.0f} s)"
-            )
-    # the best sequence and the shipped loop, each flown on to touchdown
-    _, best_rep, best_rec, _ = fly(sc, best_x, None)
-    _, ship_rep, ship_rec, _ = fly(sc, np.zeros(n), None)
+    progress(
+        f"{sc.name}: motor lag {af.motor_time_constant_up_s * 1e3:g} ms up / {af.motor_time_constant_down_s * 1e3:g} ms down, "
+        f"reaction {reaction_s * 1e3:g} ms ({sc.start.reaction}), strategy {strategy}; "
+        f"{pr.intervals} intervals over {horizon_s:g} s, {starts} starts ..."
+    )
+    first = None
+    if strategy == "three_rotor":
+        # cutting the opposite rotor is one of the three-rotor commands: its optimum is a start, so
+        # the three-rotor bound is never above the birotor one
+        bi = dataclasses.replace(pr, strategy="birotor")
+        progress("  the birotor optimum first, as a start:")
+        b = ocp.solve(bi, guesses(bi, lt[k0:] - lt[k0], lx[k0:], 1, seed), progress=progress)[0]
+        first = (b.x, ocp.accelerations(pr, b.x))
+    sols = ocp.solve(pr, guesses(pr, lt[k0:] - lt[k0], lx[k0:], starts, seed, first), progress=progress)
+    best = sols[0]
+    rt, rx = resimulate(pr, best, sc)
+    window = lt <= reaction_s + horizon_s + 1e-9
+    ok = [s.altitude_loss_m for s in sols if s.success]
+    loop_loss = deepest_below(down0, lx[window, X_POS + 2])
     return {
-        "tau_s": tau_s,
-        "reaction_s": reaction_s,
-        "window_s": window_s,
+        "scenario": sc.name,
+        "strategy": strategy,
+        "during_reaction": sc.start.reaction,
+        "motor_time_constant_up_s": af.motor_time_constant_up_s,
+        "motor_time_constant_down_s": af.motor_time_constant_down_s,
+        "reaction_delay_s": reaction_s,
         "horizon_s": horizon_s,
-        "generations": int(es.countiter),
-        "flights": rollouts,
-        "seed": seed,
-        "sigma": sigma,
+        "intervals": pr.intervals,
+        "fine_interval_s": pr.fine_interval_s,
+        "interval_s": pr.interval_s,
+        "terminal": {
+            "tilt_max_deg": pr.terminal_tilt_deg,
+            "axis_rate_max_rad_s": pr.terminal_axis_rate_rad_s,
+            "down_speed_max_m_s": 0.0,
+            "thrust_over_weight_min": 1.0,
+        },
+        "recoverable": best.recoverable,
+        "terminal_slack": list(best.terminal_slack),
+        "bound_altitude_loss_m": max(pre_loss, best.altitude_loss_m),
+        "resimulated_altitude_loss_m": max(pre_loss, deepest_below(down0, rx[:, X_POS + 2])),
+        "loop_altitude_loss_m": loop_loss,
+        "reaction_phase_loss_m": pre_loss,
+        "loop_outcome": report["outcome"],
+        "loop_sink_below_plan_m": report["max_altitude_loss_m"],
+        "loop_touchdown_speed_m_s": report["touchdown_speed_m_s"],
+        "bound_terminal": best.terminal,
+        "resimulated_terminal": ocp.terminal_figures(rx[-1]),
+        "starts": [
+            {
+                "start": s.start,
+                "status": s.status,
+                "success": s.success,
+                "iterations": s.iterations,
+                "altitude_loss_m": s.altitude_loss_m,
+            }
+            for s in sorted(sols, key=lambda z: z.start)
+        ],
+        "starts_spread_m": (max(ok) - min(ok)) if ok else math.nan,
         "wall_time_s": time.perf_counter() - wall0,
-        "shipped": {
-            "cost_m": base_cost,
-            "outcome": ship_rep["outcome"],
-            "altitude_lost_m": ship_rep["max_altitude_loss_m"],
-            "touchdown_speed_m_s": ship_rep["touchdown_speed_m_s"],
-        },
-        "best": {
-            "cost_m": best_cost,
-            "outcome": best_rep["outcome"],
-            "altitude_lost_m": best_rep["max_altitude_loss_m"],
-            "touchdown_speed_m_s": best_rep["touchdown_speed_m_s"],
-        },
-        "best_corrections": [round(float(v), 4) for v in best_x],
-        "_records": (ship_rec, best_rec),
+        "_loop": (lt, lx),
+        "_bound": (best.t_s + reaction_s, best.x),
+        "_resim": (rt + reaction_s, rx),
+        "_down0": down0,
     }
 
 
-def plot(result: dict, path: Path) -> None:
-    import matplotlib
+def min_altitude(
+    airframe: str | None,
+    taus_s,
+    reactions_s,
+    tau_down_s: float | None = None,
+    strategy: str = "birotor",
+    during_reaction: str | None = None,
+    progress=print,
+    **solve,
+) -> list[dict]:
+    """Per lag and reaction delay, the hover height (m above the ground) below which no controller
+    saves the vehicle: the bound's altitude loss from a hover plus the landing gear's height."""
+    rows = []
+    for tau in taus_s:
+        for reaction in reactions_s:
+            sc = with_reaction(hover_scenario(tau, reaction, tau_down_s), during_reaction)
+            if airframe is not None:
+                sc = dataclasses.replace(sc, airframe=str(resolve(airframe)))
+            gear_m = sc.load_airframe().landing_gear_height_m
+            r = bound(sc, strategy, progress=lambda *a: None, **solve)
+            row = {
+                "airframe": sc.load_airframe().name,
+                "motor_time_constant_up_s": r["motor_time_constant_up_s"],
+                "motor_time_constant_down_s": r["motor_time_constant_down_s"],
+                "reaction_delay_s": reaction,
+                "during_reaction": r["during_reaction"],
+                "strategy": strategy,
+                "recoverable": r["recoverable"],
+                "bound_altitude_loss_m": r["bound_altitude_loss_m"],
+                "min_altitude_m": r["bound_altitude_loss_m"] + gear_m if r["recoverable"] else math.nan,
+                "loop_altitude_loss_m": r["loop_altitude_loss_m"],
+            }
+            progress(
+                f"  lag {tau * 1e3:g} ms, reaction {reaction * 1e3:g} ms: "
+                + (
+                    f"no controller saves it below {row['min_altitude_m']:.2f} m (bound {row['bound_altitude_loss_m']:.3f} m lost"
+                    f" + gear {gear_m:.2f} m; the shipped loop loses {row['loop_altitude_loss_m']:.3f} m)"
+                    if r["recoverable"]
+                    else f"not recoverable within {r['horizon_s']:g} s by any command sequence"
+                )
+            )
+            rows.append(row)
+    return rows
 
+
+def public(result: dict) -> dict:
+    """The report without its arrays."""
+    return {k: v for k, v in result.items() if not k.startswith("_")}
+
+
+def _tilt_deg(xs: np.ndarray) -> np.ndarray:
+    q = xs[:, X_QUAT : X_QUAT + 4]
+    r22 = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2) / np.sum(q**2, axis=1)
+    return np.degrees(np.arccos(np.clip(r22, -1.0, 1.0)))
+
+
+def plot(result: dict, path: Path) -> None:
+    """Sink below the failure altitude, tilt and the optimum's rotor speeds against time."""
+    from failsafe.model.extras import require
+
+    matplotlib = require("matplotlib", "plots", "sitl bound --plot")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
-    for rec, label in zip(result["_records"], ("shipped loop", "best found")):
-        t = np.array(rec.t_s)
-        sink = np.array(rec.pos_ned_m)[:, 2] - np.array(rec.ref_pos_ned_m)[:, 2]
-        keep = t <= result["horizon_s"] + 0.5
-        ax1.plot(t[keep], sink[keep], label=label)
-        ax2.plot(t[keep], np.degrees(rec.attitude_error_rad)[keep], label=label)
-    ax1.set_ylabel("sink below the plan (m)")
-    ax2.set_ylabel("thrust-axis error (deg)")
-    ax2.set_xlabel("sim time (s); the motor fails at 0")
-    ax1.legend()
-    ax1.grid(True)
-    ax2.grid(True)
+    down0 = result["_down0"]
+    end = result["reaction_delay_s"] + result["horizon_s"]
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, sharex=True, figsize=(8, 8))
+    for key, label, style in (
+        ("_loop", "shipped loop", "-"),
+        ("_bound", "bound (optimum)", "-"),
+        ("_resim", "optimum re-simulated", "--"),
+    ):
+        t, xs = result[key]
+        keep = t <= end + 1e-9
+        ax1.plot(t[keep], xs[keep, X_POS + 2] - down0, style, label=label)
+        ax2.plot(t[keep], _tilt_deg(xs[keep]), style, label=label)
+    t, xs = result["_bound"]
+    for i in range(4):
+        ax3.plot(t, xs[:, X_MOTOR + i], label=f"motor {i + 1}")
+    ax1.invert_yaxis()
+    ax1.set_ylabel("below the failure altitude (m)")
+    ax2.set_ylabel("tilt (deg)")
+    ax3.set_ylabel("optimum rotor speed (rad/s)")
+    ax3.set_xlabel("time from the failure (s)")
+    for ax in (ax1, ax2, ax3):
+        ax.grid(True)
+        ax.legend(fontsize=8)
     fig.suptitle(
-        f"hover_transient, motor lag {result['tau_s'] * 1e3:.0f} ms, reaction {result['reaction_s'] * 1e3:.0f} ms: "
-        f"shipped {result['shipped']['altitude_lost_m']:.2f} m, best found {result['best']['altitude_lost_m']:.2f} m lost"
+        f"{result['scenario']}, {result['strategy']}, lag {result['motor_time_constant_up_s'] * 1e3:g}/"
+        f"{result['motor_time_constant_down_s'] * 1e3:g} ms, reaction {result['reaction_delay_s'] * 1e3:g} ms "
+        f"({result['during_reaction']}): bound {result['bound_altitude_loss_m']:.3f} m, loop {result['loop_altitude_loss_m']:.3f} m"
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -36,6 +36,14 @@ that link while monitoring before the failure (its TIMESYNC probes and
 ``failsafe.core.linkdelay.needed_loop_delay_s``, which only ever raise the design): an
 in-air start with the motor already failed leaves it no time to probe.  Their outcomes go beside the offline ones in the report's ``loopback``
 section (the agreement table); the offline part of the report does not depend on it.
+
+``--bound K`` solves :mod:`sitl.analysis.bound` for K of the drawn cases (evenly spaced, as
+``--loopback``): the least altitude any rotor commands could lose from the case's state at the
+engagement, with the case's plant, lag and mean wind.  A case is *survivable* when the bound
+ends recoverable with its gear above the ground (``altitude_m`` above the landing gear height
+plus the bound's loss).  The ``bound`` section gives the loop's survival of the survivable cases
+with its Wilson interval, and writes every survivable case the loop lost as a replayable
+scenario.
 """
 
 from __future__ import annotations
@@ -419,6 +427,89 @@ def loopback_section(rows: list[dict]) -> dict:
     }
 
 
+# ---- the bound: which cases any controller could have survived --------------------------------
+
+BOUND_METHOD = (
+    "sitl.analysis.bound on the case's scenario (its plant with the mismatch, lag, mean wind, start state, "
+    "reaction delay flown by the vehicle's autopilot): birotor, one start, the input held 2 ms over the first "
+    "0.4 s and 10 ms after, 2 s to a recoverable end (a finer grid lowers the bound by 0.01-0.02 m, so a case "
+    "within that of the ground is called unsurvivable). Survivable: recoverable, with the gear above the ground "
+    "at the bound's deepest point (clearance_m > 0)."
+)
+
+
+def run_bound_case(seed: int, index: int, offline_row: dict) -> dict:
+    """The bound of run ``index``, and whether the case was survivable at all."""
+    from sitl.analysis.bound import bound
+
+    c = draw_case(seed, index)
+    sc = build_scenario(scenario_dict(c, seed, offline_row["reaction_delay_s"]))
+    gear_m = sc.load_airframe().landing_gear_height_m
+    row = {
+        "index": index,
+        "altitude_m": c["altitude_m"],
+        "reaction_delay_s": offline_row["reaction_delay_s"],
+        "motor_time_constant_s": c["motor_time_constant_s"],
+        "mass_scale": c["mass_scale"],
+        "loop_outcome": offline_row["outcome"],
+        "loop_landed": bool(offline_row["survived"]),
+    }
+    try:
+        r = bound(sc, "birotor", starts=1, fine_interval_s=0.002, fine_window_s=0.4, progress=lambda *a: None)
+    except Exception as exc:  # noqa: BLE001 - a case the bound cannot solve is reported, not a lost campaign
+        return {**row, "error": f"{type(exc).__name__}: {exc}", "survivable": None}
+    clearance = c["altitude_m"] - gear_m - r["bound_altitude_loss_m"]
+    return {
+        **row,
+        "error": "",
+        "bound_altitude_loss_m": r["bound_altitude_loss_m"],
+        "resimulated_altitude_loss_m": r["resimulated_altitude_loss_m"],
+        "loop_altitude_loss_m": r["loop_altitude_loss_m"],
+        "recoverable": r["recoverable"],
+        "clearance_m": clearance,
+        "survivable": bool(r["recoverable"] and clearance > 0.0),
+        "solve_status": r["starts"][0]["status"],
+    }
+
+
+def bound_section(rows: list[dict], lost_paths: list[str]) -> dict:
+    """The loop's survival of the cases the bound says were survivable."""
+    surv = [r for r in rows if r["survivable"]]
+    landed = sum(r["loop_landed"] for r in surv)
+    return {
+        "cases": len(rows),
+        "survivable": len(surv),
+        "not_survivable": sum(r["survivable"] is False for r in rows),
+        "errors": sum(r["survivable"] is None for r in rows),
+        "loop_landed_of_survivable": landed,
+        "survival_of_survivable": landed / len(surv) if surv else math.nan,
+        "wilson95": list(wilson(landed, len(surv))),
+        "loop_landed_of_unsurvivable": sum(r["loop_landed"] for r in rows if r["survivable"] is False),
+        "lost_survivable": lost_paths,
+        "method": BOUND_METHOD,
+        "cases_detail": rows,
+    }
+
+
+def write_lost_survivable(seed: int, rows: list[dict], out_dir: Path) -> list[str]:
+    """Every survivable case the loop lost, as a scenario file that replays it; their paths."""
+    paths = []
+    for r in rows:
+        if not (r["survivable"] and not r["loop_landed"]):
+            continue
+        out_dir.mkdir(parents=True, exist_ok=True)
+        data = scenario_dict(draw_case(seed, r["index"]), seed, r["reaction_delay_s"])
+        p = out_dir / f"{data['name']}.toml"
+        head = (
+            f"# sitl montecarlo --bound: survivable (the bound loses {r['bound_altitude_loss_m']:.2f} m of "
+            f"{r['altitude_m']:.2f} m, clearance {r['clearance_m']:.2f} m) but the loop {r['loop_outcome']}; "
+            f"replay: sitl scenario {p.name} --offline; its bound: sitl bound {p.name} --report bound.json\n"
+        )
+        p.write_text(head + tomli_w.dumps(data))
+        paths.append(str(p))
+    return paths
+
+
 # ---- the campaign ------------------------------------------------------------------------
 
 
@@ -454,6 +545,24 @@ def campaign(runs: int, seed: int, jobs: int | None = None, dask_address: str | 
                 bar.update(1)
     bar.close()
     return [results[i] for i in range(runs)]
+
+
+def bound_campaign(seed: int, indices: list[int], offline_rows: list[dict], jobs: int | None, progress: bool) -> list[dict]:
+    """The bound of each of ``indices``, in their order (a solve takes 10-30 s and 2 GB)."""
+    bar = _progress(len(indices), progress)
+    out: dict[int, dict] = {}
+    if jobs == 1:
+        for i, row in zip(indices, offline_rows):
+            out[i] = run_bound_case(seed, i, row)
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(run_bound_case, seed, i, row): i for i, row in zip(indices, offline_rows)}
+            for f in as_completed(futures):
+                out[futures[f]] = f.result()
+                bar.update(1)
+    bar.close()
+    return [out[i] for i in indices]
 
 
 # ---- the report --------------------------------------------------------------------------
@@ -662,8 +771,10 @@ def main_montecarlo(
     plots_dir: Path | None,
     progress: bool = True,
     loopback: int = 0,
+    bound: int = 0,
 ) -> dict:
     indices = loopback_indices(runs, loopback)
+    bound_indices = loopback_indices(runs, bound)
     results = campaign(runs, seed, jobs, dask_address, progress)
     failed_dir = report_path.parent / f"{report_path.stem}_failed"
     failed = write_failed(results, failed_dir)
@@ -679,6 +790,10 @@ def main_montecarlo(
                 print(f"loopback {n}/{len(indices)}: run {i} ({row['clock']}) offline {row['offline_outcome']}, "
                       f"loopback {row['loopback_outcome']}{'' if row['agree'] else '  (disagree)'}", flush=True)  # fmt: skip
         report["loopback"] = loopback_section(rows)
+    if bound_indices:
+        rows = bound_campaign(seed, bound_indices, [results[i]["row"] for i in bound_indices], jobs, progress)
+        lost = write_lost_survivable(seed, rows, report_path.parent / f"{report_path.stem}_lost_survivable")
+        report["bound"] = bound_section(rows, [os.path.relpath(p, report_path.parent) for p in lost])
     report_path.parent.mkdir(parents=True, exist_ok=True)
     report_path.write_text(json.dumps(report, indent=1, sort_keys=True))
     if plots_dir is not None:

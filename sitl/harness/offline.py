@@ -86,12 +86,14 @@ def landing_descent(site_ned_m, airframe: Airframe, sc: Scenario) -> Line:
     return Line(tuple(site_ned_m), target, duration)
 
 
-def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = None) -> tuple[dict, FlightRecord]:
+def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = None, observe=None) -> tuple[dict, FlightRecord]:
     """Fly ``sc`` offline; return the report dict and the flight record.
 
     ``controller_hook(controller)`` returns the controller to fly instead (a wrapper around the
-    scenario's, as ``sitl bound`` uses); ``stop_at_s`` ends the flight at that sim time (the
-    outcome is then ``timeout`` unless it touched down before)."""
+    scenario's); ``stop_at_s`` ends the flight at that sim time (the outcome is then ``timeout``
+    unless it touched down before); ``observe(t_s, x)`` receives a copy of the plant's state
+    vector at every control period in the air, before that period's command (``sitl bound``
+    starts from the state at the engagement)."""
     wall0 = time.perf_counter()
     model = sc.load_airframe()
     plant_af = plant_airframe(model, sc)
@@ -189,6 +191,8 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
             measurements.append(measurements[-1] if lost and measurements else fresh)  # downlink loss: held
             meas = measurements[0]  # the oldest kept: meas_delay_steps periods old once full
             via_link = k >= delay_steps
+            if observe is not None:
+                observe(t, x.copy())
             if not via_link:
                 cmd = tuple(motors0)
                 if autopilot is not None:
