@@ -116,14 +116,13 @@ def cmd_scenario(args) -> int:
 
 
 def _ms_list(name: str, text: str | None) -> list[float]:
+    field = name.lstrip("-").replace("-", "_")
     if text is None:
-        raise ConfigError(name, name.lstrip("-"), None, "a comma-separated list of ms, e.g. 30,50", "is missing (with --bound)")
+        raise ConfigError(name, field, None, "a comma-separated list of ms, e.g. 30,50", "is missing (with --bound)")
     try:
         return [float(v) * 1e-3 for v in text.split(",")]
     except ValueError:
-        raise ConfigError(
-            name, name.lstrip("-"), text, "a comma-separated list of ms, e.g. 30,50", "is not a list of numbers"
-        ) from None
+        raise ConfigError(name, field, text, "a comma-separated list of ms, e.g. 30,50", "is not a list of numbers") from None
 
 
 def cmd_min_altitude_bound(args) -> int:
@@ -135,7 +134,9 @@ def cmd_min_altitude_bound(args) -> int:
     print(
         f"the least hover height any controller survives from, per motor lag and reaction delay ({args.strategy}, from the bound):"
     )
-    rows = min_altitude(args.airframe, taus, reactions, down, args.strategy, args.during_reaction)
+    if not 1 <= args.starts <= 20:
+        raise ConfigError("--starts", "starts", args.starts, "1..20", "is out of range")
+    rows = min_altitude(args.airframe, taus, reactions, down, args.strategy, args.during_reaction, starts=args.starts)
     if args.report:
         write_report({"min_altitude": rows}, args.report)
         print(f"wrote {args.report}")
@@ -568,6 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--reaction-ms", help="with --bound: reaction delays, ms, comma-separated")
     sp.add_argument("--strategy", choices=("birotor", "three_rotor"), default="birotor", help="with --bound; default birotor")
     sp.add_argument("--during-reaction", choices=("autopilot", "hold"), help="with --bound; default: the vehicle's autopilot")
+    sp.add_argument("--starts", type=int, default=3, help="with --bound: initial guesses per solve; default 3")
     sp.add_argument("--report", help="with --bound: write the table (JSON) here")
     sp.add_argument("--low", type=float, default=0.6, help="lowest altitude to try, m")
     sp.add_argument("--high", type=float, default=5.0, help="highest altitude to try, m")

@@ -248,7 +248,7 @@ def test_sitl_min_altitude_from_the_bound(tmp_path):
     out = tmp_path / "min.json"
     r = run(
         str(BIN / "sitl"), "min-altitude", "--bound", "--tau-ms", "30", "--reaction-ms", "30", "--during-reaction", "hold",
-        "--report", str(out), timeout=300,
+        "--starts", "1", "--report", str(out), timeout=300,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     m = re.search(r"lag 30 ms, reaction 30 ms: no controller saves it below (\d\.\d\d) m \(bound (\d\.\d{3}) m lost", r.stdout)
