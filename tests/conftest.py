@@ -92,7 +92,7 @@ def _exclusive_or_shared(request, tmp_path_factory):
 # the longest modules first (booted firmware, real-time flights): two workers then end together instead of one
 # waiting for the other's last long file; within a module the order is kept
 LONGEST_FIRST = ("test_px4_dds_daemon", "test_ardupilot_failsafe", "test_px4_sitl", "test_ardupilot_sitl", "test_wheel",
-                 "test_loopback", "test_relay", "test_montecarlo", "test_readme_commands", "test_daemon_input",
+                 "test_loopback", "test_relay", "test_montecarlo", "test_readme_commands", "test_bound", "test_daemon_input",
                  "test_sitl_process", "test_operator")  # fmt: skip
 
 
