@@ -284,7 +284,15 @@ def cmd_bound(args) -> int:
     if not 0.5 <= args.horizon_s <= 5.0:
         raise ConfigError("--horizon-s", "horizon_s", args.horizon_s, "0.5..5 s", "is out of range")
     sc = _bound_scenario(args)
-    r = bound(sc, args.strategy, starts=args.starts, horizon_s=args.horizon_s, seed=args.seed)
+    if not args.horizon_s <= args.max_horizon_s <= 10.0:
+        raise ConfigError(
+            "--max-horizon-s",
+            "max_horizon_s",
+            args.max_horizon_s,
+            f"{args.horizon_s:g}..10 s (at least --horizon-s)",
+            "is out of range",
+        )
+    r = bound(sc, args.strategy, starts=args.starts, horizon_s=args.horizon_s, seed=args.seed, max_horizon_s=args.max_horizon_s)
     print(_bound_summary(r))
     write_report(public(r), args.report)
     print(f"wrote {args.report}")
@@ -536,6 +544,8 @@ def _bound_args(sp) -> None:
                     help="who flies the reaction delay: the vehicle's autopilot, or the three rotors held at hover (default: as the scenario says)")  # fmt: skip
     sp.add_argument("--starts", type=int, default=3, help="initial guesses per solve; default 3")
     sp.add_argument("--horizon-s", type=float, default=2.0, help="from the engagement to the recoverable end, s; default 2")
+    sp.add_argument("--max-horizon-s", type=float, default=8.0,
+                    help="while not recoverable, solve again with the horizon doubled up to this, s; default 8")  # fmt: skip
     sp.add_argument("--seed", type=seed_arg, default=0, help="seed of the disturbed starts; default 0")
 
 

@@ -167,6 +167,23 @@ def test_a_transient_that_cannot_recover_within_the_horizon_is_said_to_be_so():
     assert not r["recoverable"] and max(r["terminal_slack"]) > 1e-3
 
 
+@pytest.mark.slow
+def test_a_horizon_too_short_is_doubled_until_the_transient_recovers():
+    """The same 50/50 transient with a 0.6 s horizon and room to retry: solved again at 1.2 s and at
+    2.4 s, and recoverable there (a heavy plant's sink takes longer than the default 2 s to stop)."""
+    sc = with_reaction(hover_scenario(0.05, 0.05), "hold")
+    lines = []
+    r = bound(sc, starts=1, horizon_s=0.6, max_horizon_s=2.4, fine_interval_s=0.01, progress=lines.append)
+    assert r["recoverable"] and r["horizon_s"] == pytest.approx(2.4), r["terminal_slack"]
+    assert "  not recoverable yet: again with a 1.2 s horizon" in lines
+    assert "  not recoverable yet: again with a 2.4 s horizon" in lines
+
+
+def test_a_maximum_horizon_below_the_horizon_is_refused():
+    with pytest.raises(ValueError, match=r"max_horizon_s = 1.0: allowed >= horizon_s = 2.0 s"):
+        bound(hover_scenario(0.03, 0.03), horizon_s=2.0, max_horizon_s=1.0)
+
+
 def test_resimulate_flies_from_the_engagement_state():
     pr = _problem(horizon_s=0.1, fine_window_s=0.0)
     t = pr.node_times_s

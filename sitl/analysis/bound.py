@@ -123,14 +123,21 @@ def bound(
     starts: int = 3,
     horizon_s: float = 2.0,
     seed: int = 0,
+    max_horizon_s: float | None = None,
     fine_interval_s: float = 0.001,
     fine_window_s: float = 0.5,
     interval_s: float = 0.01,
     progress=print,
 ) -> dict:
-    """Solve the bound for ``sc``; the report dict (``_`` keys hold arrays for the plot)."""
+    """Solve the bound for ``sc``; the report dict (``_`` keys hold arrays for the plot).  An optimum
+    that is not recoverable within ``horizon_s`` is solved again with the horizon doubled, up to
+    ``max_horizon_s`` (default: no retry)."""
     if strategy not in ocp.STRATEGIES:
         raise ValueError(f"strategy = {strategy!r}: allowed {', '.join(ocp.STRATEGIES)}")
+    if max_horizon_s is None:
+        max_horizon_s = horizon_s
+    if not max_horizon_s >= horizon_s:
+        raise ValueError(f"max_horizon_s = {max_horizon_s}: allowed >= horizon_s = {horizon_s} s")
     wall0 = time.perf_counter()
     af = plant_airframe(sc.load_airframe(), sc)
     if not (af.motor_time_constant_up_s > 0.0 and af.motor_time_constant_down_s > 0.0):
@@ -145,35 +152,41 @@ def bound(
         raise ValueError(f"{sc.name}: the vehicle reached the ground before the engagement at {reaction_s} s")
     down0 = float(lx[0, X_POS + 2])
     pre_loss = deepest_below(down0, lx[: k0 + 1, X_POS + 2])
-    pr = ocp.Problem(
-        af,
-        sc.failed_motor,
-        strategy,
-        tuple(float(v) for v in lx[k0]),
-        down0,
-        horizon_s=horizon_s,
-        interval_s=interval_s,
-        fine_interval_s=fine_interval_s,
-        fine_window_s=min(fine_window_s, horizon_s),
-        gyroscopics=sc.gyroscopics,
-        wind_ned_m_s=tuple(sc.wind.wind_ned_m_s),
-        linear_drag_n_s_m=sc.wind.linear_drag_n_s_m,
-    )
-    progress(
-        f"{sc.name}: motor lag {af.motor_time_constant_up_s * 1e3:g} ms up / {af.motor_time_constant_down_s * 1e3:g} ms down, "
-        f"reaction {reaction_s * 1e3:g} ms ({sc.start.reaction}), strategy {strategy}; "
-        f"{pr.intervals} intervals over {horizon_s:g} s, {starts} starts ..."
-    )
-    first = None
-    if strategy == "three_rotor":
-        # cutting the opposite rotor is one of the three-rotor commands: its optimum is a start, so
-        # the three-rotor bound is never above the birotor one
-        bi = dataclasses.replace(pr, strategy="birotor")
-        progress("  the birotor optimum first, as a start:")
-        b = ocp.solve(bi, guesses(bi, lt[k0:] - lt[k0], lx[k0:], 1, seed), progress=progress)[0]
-        first = (b.x, ocp.accelerations(pr, b.x))
-    sols = ocp.solve(pr, guesses(pr, lt[k0:] - lt[k0], lx[k0:], starts, seed, first), progress=progress)
-    best = sols[0]
+    while True:
+        pr = ocp.Problem(
+            af,
+            sc.failed_motor,
+            strategy,
+            tuple(float(v) for v in lx[k0]),
+            down0,
+            horizon_s=horizon_s,
+            interval_s=interval_s,
+            fine_interval_s=fine_interval_s,
+            fine_window_s=min(fine_window_s, horizon_s),
+            gyroscopics=sc.gyroscopics,
+            wind_ned_m_s=tuple(sc.wind.wind_ned_m_s),
+            linear_drag_n_s_m=sc.wind.linear_drag_n_s_m,
+        )
+        progress(
+            f"{sc.name}: motor lag {af.motor_time_constant_up_s * 1e3:g} ms up / {af.motor_time_constant_down_s * 1e3:g} ms down, "
+            f"reaction {reaction_s * 1e3:g} ms ({sc.start.reaction}), strategy {strategy}; "
+            f"{pr.intervals} intervals over {horizon_s:g} s, {starts} starts ..."
+        )
+        first = None
+        if strategy == "three_rotor":
+            # cutting the opposite rotor is one of the three-rotor commands: its optimum is a start, so
+            # the three-rotor bound is never above the birotor one
+            bi = dataclasses.replace(pr, strategy="birotor")
+            progress("  the birotor optimum first, as a start:")
+            b = ocp.solve(bi, guesses(bi, lt[k0:] - lt[k0], lx[k0:], 1, seed), progress=progress)[0]
+            first = (b.x, ocp.accelerations(pr, b.x))
+        sols = ocp.solve(pr, guesses(pr, lt[k0:] - lt[k0], lx[k0:], starts, seed, first), progress=progress)
+        best = sols[0]
+        # a small thrust margin takes longer than the horizon to stop a sink: then a longer one
+        if best.recoverable or horizon_s >= max_horizon_s:
+            break
+        horizon_s = min(2.0 * horizon_s, max_horizon_s)
+        progress(f"  not recoverable yet: again with a {horizon_s:g} s horizon")
     rt, rx = resimulate(pr, best, sc)
     window = lt <= reaction_s + horizon_s + 1e-9
     ok = [s.altitude_loss_m for s in sols if s.success]
@@ -237,6 +250,7 @@ def min_altitude(
 ) -> list[dict]:
     """Per lag and reaction delay, the hover height (m above the ground) below which no controller
     saves the vehicle: the bound's altitude loss from a hover plus the landing gear's height."""
+    solve.setdefault("max_horizon_s", 8.0)
     rows = []
     for tau in taus_s:
         for reaction in reactions_s:

@@ -429,10 +429,11 @@ def loopback_section(rows: list[dict]) -> dict:
 
 # ---- the bound: which cases any controller could have survived --------------------------------
 
+BOUND_MAX_HORIZON_S = 8.0  # s; a heavy plant with a slow lag needs more than 2 s to stop its sink
 BOUND_METHOD = (
     "sitl.analysis.bound on the case's scenario (its plant with the mismatch, lag, mean wind, start state, "
     "reaction delay flown by the vehicle's autopilot): birotor, one start, the input held 2 ms over the first "
-    "0.4 s and 10 ms after, 2 s to a recoverable end (a finer grid lowers the bound by 0.01-0.02 m, so a case "
+    "0.4 s and 10 ms after, 2 s to a recoverable end, doubled up to 8 s while it is not recoverable (a finer grid lowers the bound by 0.01-0.02 m, so a case "
     "within that of the ground is called unsurvivable). Survivable: recoverable, with the gear above the ground "
     "at the bound's deepest point (clearance_m > 0)."
 )
@@ -455,7 +456,15 @@ def run_bound_case(seed: int, index: int, offline_row: dict) -> dict:
         "loop_landed": bool(offline_row["survived"]),
     }
     try:
-        r = bound(sc, "birotor", starts=1, fine_interval_s=0.002, fine_window_s=0.4, progress=lambda *a: None)
+        r = bound(
+            sc,
+            "birotor",
+            starts=1,
+            max_horizon_s=BOUND_MAX_HORIZON_S,
+            fine_interval_s=0.002,
+            fine_window_s=0.4,
+            progress=lambda *a: None,
+        )
     except Exception as exc:  # noqa: BLE001 - a case the bound cannot solve is reported, not a lost campaign
         return {**row, "error": f"{type(exc).__name__}: {exc}", "survivable": None}
     clearance = c["altitude_m"] - gear_m - r["bound_altitude_loss_m"]
