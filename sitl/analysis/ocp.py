@@ -11,8 +11,8 @@ by direct multiple shooting.
 ``-w / tau_down <= dw/dt <= (w_max - w) / tau_up``, and every rate in between is one command
 (``c = w + tau dw/dt``).  The problem takes the rotor acceleration as its input under those
 two linear bounds, so it is smooth and it loses nothing of the command set.  The input is held
-over each ``interval_s``; the bounds hold at both ends of it, and so over all of it (the
-command is monotone in between).  A rotor whose command is fixed (the failed one, and the
+over each interval (``fine_interval_s`` up to ``fine_window_s``, then ``interval_s``); the bounds
+hold at both ends of it, and so over all of it (the command is monotone in between).  A rotor whose command is fixed (the failed one, and the
 opposite one for the birotor) follows ``-w / tau_down``.
 
 **Recoverable.**  The terminal state must be one from which a controller can go on: the
