@@ -534,13 +534,16 @@ def cmd_config_reference(args) -> int:
 
 
 def _bound_args(sp) -> None:
+    from sitl.analysis.ocp import STRATEGIES
+    from sitl.harness.scenario import REACTIONS as DURING_REACTION
+
     sp.add_argument("scenario", nargs="?", help="a scenario file: the airframe, the start state, the lag and the reaction delay")
     sp.add_argument("--tau-ms", type=float, help="shortcut for the 5 m hover (hover_transient): motor lag spinning up, ms")
     sp.add_argument("--tau-down-ms", type=float, help="with --tau-ms: motor lag spinning down, ms (default: as up)")
     sp.add_argument("--reaction-ms", type=float, help="with --tau-ms: the reaction delay (detection + engagement), ms")
-    sp.add_argument("--strategy", choices=("birotor", "three_rotor"), default="birotor",
+    sp.add_argument("--strategy", choices=STRATEGIES, default="birotor",
                     help="birotor: the opposite rotor is cut (the paper); three_rotor: it stays free; default birotor")  # fmt: skip
-    sp.add_argument("--during-reaction", choices=("autopilot", "hold"),
+    sp.add_argument("--during-reaction", choices=DURING_REACTION,
                     help="who flies the reaction delay: the vehicle's autopilot, or the three rotors held at hover (default: as the scenario says)")  # fmt: skip
     sp.add_argument("--starts", type=int, default=3, help="initial guesses per solve; default 3")
     sp.add_argument("--horizon-s", type=float, default=2.0, help="from the engagement to the recoverable end, s; default 2")
@@ -552,6 +555,8 @@ def _bound_args(sp) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from failsafe import __version__
     from failsafe.control.controllers import REGISTRY
+    from sitl.analysis.ocp import STRATEGIES
+    from sitl.harness.scenario import REACTIONS as DURING_REACTION
     from sitl.model.physics import GYROSCOPICS
 
     ap = argparse.ArgumentParser(prog="sitl", description="Birotor failsafe SITL: vehicle simulation and scenario runs.")
@@ -577,8 +582,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--tau-ms", help="with --bound: motor lags spinning up, ms, comma-separated")
     sp.add_argument("--tau-down-ms", type=float, help="with --bound: motor lag spinning down, ms (default: as up)")
     sp.add_argument("--reaction-ms", help="with --bound: reaction delays, ms, comma-separated")
-    sp.add_argument("--strategy", choices=("birotor", "three_rotor"), default="birotor", help="with --bound; default birotor")
-    sp.add_argument("--during-reaction", choices=("autopilot", "hold"), help="with --bound; default: the vehicle's autopilot")
+    sp.add_argument("--strategy", choices=STRATEGIES, default="birotor", help="with --bound; default birotor")
+    sp.add_argument("--during-reaction", choices=DURING_REACTION, help="with --bound; default: the vehicle's autopilot")
     sp.add_argument("--starts", type=int, default=3, help="with --bound: initial guesses per solve; default 3")
     sp.add_argument("--report", help="with --bound: write the table (JSON) here")
     sp.add_argument("--low", type=float, default=0.6, help="lowest altitude to try, m")

@@ -31,11 +31,11 @@ import numpy as np
 from failsafe.model.resources import data_file, resolve
 from sitl.analysis import ocp
 from sitl.harness.offline import plant_airframe, run_offline
-from sitl.harness.scenario import ActuationSpec, Scenario, load_scenario
+from sitl.harness.scenario import REACTIONS, ActuationSpec, Scenario, load_scenario
 from sitl.model.physics import X_MOTOR, X_POS, X_QUAT, Plant, State
 
 SCENARIO = data_file("sitl", "scenarios", "hover_transient.toml")
-DURING_REACTION = ("autopilot", "hold")
+DURING_REACTION = REACTIONS
 RESIM_DT_S = 0.001  # s, the physics step the optimum is flown again with
 
 
@@ -257,10 +257,11 @@ def min_altitude(
             sc = with_reaction(hover_scenario(tau, reaction, tau_down_s), during_reaction)
             if airframe is not None:
                 sc = dataclasses.replace(sc, airframe=str(resolve(airframe)))
-            gear_m = sc.load_airframe().landing_gear_height_m
+            af = sc.load_airframe()
+            gear_m = af.landing_gear_height_m
             r = bound(sc, strategy, progress=lambda *a: None, **solve)
             row = {
-                "airframe": sc.load_airframe().name,
+                "airframe": af.name,
                 "motor_time_constant_up_s": r["motor_time_constant_up_s"],
                 "motor_time_constant_down_s": r["motor_time_constant_down_s"],
                 "reaction_delay_s": reaction,

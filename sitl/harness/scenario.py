@@ -29,6 +29,9 @@ NO_IMPAIRMENT = Impairment()
 DAEMON_CONFIG = data_file("failsafe", "failsafe.toml")
 
 
+REACTIONS = ("autopilot", "hold")  # who flies the reaction delay: the vehicle's autopilot, or the rotors held
+
+
 @dataclass(frozen=True)
 class StartSpec:
     """Initial state; in the air with the birotor already engaged, as the paper's cases."""
@@ -43,7 +46,7 @@ class StartSpec:
     # who flies during the reaction delay: the vehicle's own healthy-quad autopilot (holding
     # position, unaware of the dead motor, as the loopback SITL's does; gains from
     # sitl/data/sitl.toml [autopilot]) or nobody ("hold": three motors keep the quad hover command)
-    reaction: str = spec(choices=("autopilot", "hold"), default="autopilot")
+    reaction: str = spec(choices=REACTIONS, default="autopilot")
     # how the motor fails (with reaction_delay_s > 0): "propeller_loss" takes its thrust at
     # once (the rotor starts stopped, as before); "motor_off" lets it coast down from the
     # quad hover speed with the plant's spin-down constant (the ESC stops driving it)
