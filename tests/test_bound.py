@@ -132,6 +132,7 @@ def test_the_hover_shortcut_refuses_out_of_range_values(args, match):
         hover_scenario(*args)
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_the_30_30_bound_with_the_rotors_held_meets_the_issue_s_optimum():
     """Issue 19's independent optimum at 30 ms lag, 30 ms reaction held: 0.61 m; the bound is within
@@ -146,6 +147,7 @@ def test_the_30_30_bound_with_the_rotors_held_meets_the_issue_s_optimum():
     assert r["loop_altitude_loss_m"] > r["bound_altitude_loss_m"]  # a bound: the loop cannot beat it
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_the_bound_does_not_move_with_the_horizon():
     """The terminal condition makes the answer the transient's, not the horizon's: 1.5 s and 2.5 s
@@ -158,6 +160,7 @@ def test_the_bound_does_not_move_with_the_horizon():
     assert abs(losses[0] - losses[1]) < 0.005, losses
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_a_transient_that_cannot_recover_within_the_horizon_is_said_to_be_so():
     """50 ms lag and reaction: within 0.6 s no command sequence stops the fall, and the report says
@@ -167,6 +170,7 @@ def test_a_transient_that_cannot_recover_within_the_horizon_is_said_to_be_so():
     assert not r["recoverable"] and max(r["terminal_slack"]) > 1e-3
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_a_horizon_too_short_is_doubled_until_the_transient_recovers():
     """The same 50/50 transient with a 0.6 s horizon and room to retry: solved again at 1.2 s and at

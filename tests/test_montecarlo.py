@@ -196,6 +196,7 @@ def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     assert json.dumps(build_report(plain, 1, data["failed_cases"]), sort_keys=True) == json.dumps(data, sort_keys=True)
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_cli_bound_says_which_cases_were_survivable(tmp_path):
     """`sitl montecarlo --bound K` (docs/sitl.md): the bound of one drawn case, classified, in the

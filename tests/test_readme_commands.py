@@ -217,6 +217,7 @@ def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_
     assert bad.returncode == 2 and "--motors = '1,5'" in bad.stderr and "allowed: motors 1-4" in bad.stderr, bad.stderr
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_sitl_bound_solves_and_reports(tmp_path):
     """`sitl bound` (docs/results.md, "How close to the best"): one start of the 30/30 hover with the
@@ -240,6 +241,7 @@ def test_sitl_bound_solves_and_reports(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_sitl_min_altitude_from_the_bound(tmp_path):
     """`sitl min-altitude --bound` (docs/sitl.md): the height below which no controller saves the paper's
