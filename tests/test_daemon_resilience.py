@@ -236,6 +236,7 @@ def test_every_mode_request_travels_behind_an_override_in_one_datagram_on_the_wi
     proc.wait_event("engaging")
 
 
+@pytest.mark.exclusive  # real time: the vehicle's 10 ms ticks; the CI run of 82d7445 answered 14 of 30 beside a solve
 def test_a_lost_sample_is_dead_reckoned_and_its_step_taken_on_time(daemon_vehicle):
     """While flying the vehicle, a sample that does not come 1.5 periods after the last is
     predicted from the last real one (telemetry.predict_max_s): every other sample is lost

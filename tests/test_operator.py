@@ -509,6 +509,7 @@ def test_failsafe_run_logs_sigint_as_sigint_and_exits_130(tmp_path):
     assert "Traceback" not in daemon.log_text()
 
 
+@pytest.mark.exclusive  # real time: a loopback take-off under MAVSDK (timed out beside a solve in the CI run of 82d7445)
 @pytest.mark.slow
 def test_ctrl_c_in_sitl_scenario_stops_the_children(tmp_path):
     """Ctrl-C in a loopback scenario while MAVSDK takes off: one line, exit 130, sitl and failsafe stopped."""

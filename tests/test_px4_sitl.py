@@ -86,6 +86,7 @@ def _controls_since(px4, since_mono_ns: int, until_mono_ns: int | None = None) -
     return [r for r in rows if until_mono_ns is None or r[0] <= until_mono_ns]
 
 
+@pytest.mark.exclusive  # real time: it measures the DDS latency (24 ms, limit 12, beside another test in the CI run of 66859de)
 def test_dds_transport_enters_offboard_and_its_motor_commands_reach_the_simulator(px4, gcs):
     tr = Px4DdsTransport(domain_id=px4.dds_domain, instance=px4.instance)
     try:

@@ -247,3 +247,22 @@ def test_a_crash_impact_does_not_overflow_the_simulator_messages(cfg):
         core.step_index = k
         for msg in core.messages():
             assert msg.pack(enc)
+
+
+def test_a_closed_dds_transport_frees_its_domain_while_still_referenced():
+    """A real Cyclone participant on loopback (no PX4): after close() another transport starts on the same
+    domain id in this process, although the first object is still alive (a failed test's traceback keeps its
+    locals: the CI run of 66859de lost a PX4 test to 'PRECONDITION_NOT_MET ... Domain' that way)."""
+    from failsafe.daemon.dds import Px4DdsTransport
+
+    first = Px4DdsTransport(domain_id=230, offboard_rate_hz=50.0)
+    first.start_offboard_heartbeat()
+    first.close()
+    first.close()  # twice is harmless
+    second = Px4DdsTransport(domain_id=230)
+    try:
+        second.publish_offboard_mode()
+        assert second.counters["offboard_mode"] == 1
+    finally:
+        second.close()
+    assert first.participant is not None  # the object lives on; its DDS entities are gone

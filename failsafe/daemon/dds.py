@@ -253,7 +253,17 @@ class Px4DdsTransport:
         self._stop.clear()
 
     def close(self) -> None:
+        """End the heartbeat thread, then delete the readers, the writers, the participant and the
+        domain in DDS, so that another transport on the same domain id can start in this process
+        even while this object is still referenced (a traceback holds it)."""
         self.stop_offboard_heartbeat()
+        entities = [*self._readers.values(), *self._writers.values(), self.participant, self._domain]
+        self._readers, self._writers, self._domain = {}, {}, None
+        for ent in entities:
+            if ent is not None:
+                # cyclonedds-python has no public delete: its finaliser is dds_delete, and it
+                # forgets the entity, so the garbage collector's later call does nothing
+                ent.__del__()
 
     def __enter__(self) -> Px4DdsTransport:
         return self
