@@ -131,12 +131,22 @@ def cmd_min_altitude_bound(args) -> int:
 
     taus, reactions = _ms_list("--tau-ms", args.tau_ms), _ms_list("--reaction-ms", args.reaction_ms)
     down = None if args.tau_down_ms is None else args.tau_down_ms * 1e-3
+    fine_interval_s = _fine_interval_s(args)
     print(
         f"the least hover height any controller survives from, per motor lag and reaction delay ({args.strategy}, from the bound):"
     )
     if not 1 <= args.starts <= 20:
         raise ConfigError("--starts", "starts", args.starts, "1..20", "is out of range")
-    rows = min_altitude(args.airframe, taus, reactions, down, args.strategy, args.during_reaction, starts=args.starts)
+    rows = min_altitude(
+        args.airframe,
+        taus,
+        reactions,
+        down,
+        args.strategy,
+        args.during_reaction,
+        starts=args.starts,
+        fine_interval_s=fine_interval_s,
+    )
     if args.report:
         write_report({"min_altitude": rows}, args.report)
         print(f"wrote {args.report}")
@@ -292,7 +302,15 @@ def cmd_bound(args) -> int:
             f"{args.horizon_s:g}..10 s (at least --horizon-s)",
             "is out of range",
         )
-    r = bound(sc, args.strategy, starts=args.starts, horizon_s=args.horizon_s, seed=args.seed, max_horizon_s=args.max_horizon_s)
+    r = bound(
+        sc,
+        args.strategy,
+        starts=args.starts,
+        horizon_s=args.horizon_s,
+        seed=args.seed,
+        max_horizon_s=args.max_horizon_s,
+        fine_interval_s=_fine_interval_s(args),
+    )
     print(_bound_summary(r))
     write_report(public(r), args.report)
     print(f"wrote {args.report}")
@@ -550,6 +568,18 @@ def _bound_args(sp) -> None:
     sp.add_argument("--max-horizon-s", type=float, default=8.0,
                     help="while not recoverable, solve again with the horizon doubled up to this, s; default 8")  # fmt: skip
     sp.add_argument("--seed", type=seed_arg, default=0, help="seed of the disturbed starts; default 0")
+    _grid_arg(sp)
+
+
+def _grid_arg(sp, prefix: str = "") -> None:
+    sp.add_argument("--fine-interval-ms", type=float, default=1.0,
+                    help=f"{prefix}how long the input is held over the first 0.5 s after the engagement, ms (1-10); default 1")  # fmt: skip
+
+
+def _fine_interval_s(args) -> float:
+    if not 1.0 <= args.fine_interval_ms <= 10.0:
+        raise ConfigError("--fine-interval-ms", "fine_interval_ms", args.fine_interval_ms, "1..10 ms", "is out of range")
+    return args.fine_interval_ms * 1e-3
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -585,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--strategy", choices=STRATEGIES, default="birotor", help="with --bound; default birotor")
     sp.add_argument("--during-reaction", choices=DURING_REACTION, help="with --bound; default: the vehicle's autopilot")
     sp.add_argument("--starts", type=int, default=3, help="with --bound: initial guesses per solve; default 3")
+    _grid_arg(sp, "with --bound: ")
     sp.add_argument("--report", help="with --bound: write the table (JSON) here")
     sp.add_argument("--low", type=float, default=0.6, help="lowest altitude to try, m")
     sp.add_argument("--high", type=float, default=5.0, help="highest altitude to try, m")

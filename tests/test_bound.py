@@ -132,22 +132,6 @@ def test_the_hover_shortcut_refuses_out_of_range_values(args, match):
         hover_scenario(*args)
 
 
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
-@pytest.mark.slow
-def test_the_30_30_bound_with_the_rotors_held_meets_the_issue_s_optimum():
-    """Issue 19's independent optimum at 30 ms lag, 30 ms reaction held: 0.61 m; the bound is within
-    0.02 m of it, ends recoverable, and its commands flown in the physics lose the same."""
-    sc = with_reaction(hover_scenario(0.03, 0.03), "hold")
-    r = bound(sc, "birotor", starts=1, horizon_s=1.5, progress=lambda *a: None)
-    assert r["recoverable"], r["terminal_slack"]
-    assert r["bound_altitude_loss_m"] <= 0.63, r["bound_altitude_loss_m"]  # 0.620 measured
-    assert abs(r["resimulated_altitude_loss_m"] - r["bound_altitude_loss_m"]) < 0.002
-    t = r["resimulated_terminal"]
-    assert t["tilt_deg"] <= 15.1 and t["down_speed_m_s"] <= 0.01 and t["axis_rate_rad_s"] <= 1.01
-    assert r["loop_altitude_loss_m"] > r["bound_altitude_loss_m"]  # a bound: the loop cannot beat it
-
-
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_the_bound_does_not_move_with_the_horizon():
     """The terminal condition makes the answer the transient's, not the horizon's: 1.5 s and 2.5 s
@@ -160,7 +144,6 @@ def test_the_bound_does_not_move_with_the_horizon():
     assert abs(losses[0] - losses[1]) < 0.005, losses
 
 
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_a_transient_that_cannot_recover_within_the_horizon_is_said_to_be_so():
     """50 ms lag and reaction: within 0.6 s no command sequence stops the fall, and the report says
@@ -170,7 +153,6 @@ def test_a_transient_that_cannot_recover_within_the_horizon_is_said_to_be_so():
     assert not r["recoverable"] and max(r["terminal_slack"]) > 1e-3
 
 
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_a_horizon_too_short_is_doubled_until_the_transient_recovers():
     """The same 50/50 transient with a 0.6 s horizon and room to retry: solved again at 1.2 s and at

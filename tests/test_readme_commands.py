@@ -217,11 +217,12 @@ def test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_
     assert bad.returncode == 2 and "--motors = '1,5'" in bad.stderr and "allowed: motors 1-4" in bad.stderr, bad.stderr
 
 
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_sitl_bound_solves_and_reports(tmp_path):
     """`sitl bound` (docs/results.md, "How close to the best"): one start of the 30/30 hover with the
-    rotors held, its summary, its JSON and its plot (about 20 s)."""
+    rotors held, its summary, its JSON and its plot (about 30 s).  Issue 19's independent optimum there
+    is 0.61 m: the bound is within 0.02 m of it, ends recoverable, and its commands flown in the
+    physics lose the same."""
     pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
     out = tmp_path / "bound.json"
     png = tmp_path / "bound.png"
@@ -238,19 +239,24 @@ def test_sitl_bound_solves_and_reports(tmp_path):
     for key in ("bound_altitude_loss_m", "resimulated_altitude_loss_m", "loop_altitude_loss_m"):
         assert 0.0 < res[key] < 2.0, (key, res[key])
     assert len(res["starts"]) == 1 and res["starts"][0]["status"] == "Solve_Succeeded"
+    assert res["bound_altitude_loss_m"] <= 0.63, res["bound_altitude_loss_m"]  # 0.612 measured
+    assert abs(res["resimulated_altitude_loss_m"] - res["bound_altitude_loss_m"]) < 0.002
+    t = res["resimulated_terminal"]
+    assert t["tilt_deg"] <= 15.1 and t["down_speed_m_s"] <= 0.01 and t["axis_rate_rad_s"] <= 1.01, t
+    assert res["loop_altitude_loss_m"] > res["bound_altitude_loss_m"]  # a bound: the loop cannot beat it
     assert png.stat().st_size > 10_000
 
 
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_sitl_min_altitude_from_the_bound(tmp_path):
     """`sitl min-altitude --bound` (docs/sitl.md): the height below which no controller saves the paper's
-    airframe at 30 ms lag and 30 ms reaction, with the rotors held (about 30 s)."""
+    airframe at 30 ms lag and 30 ms reaction, with the rotors held, on the 10 ms grid (about 10 s; the
+    1 ms grid's figure is test_sitl_bound_solves_and_reports')."""
     pytest.importorskip("casadi", reason="the [analysis] extra (casadi) is not installed")
     out = tmp_path / "min.json"
     r = run(
         str(BIN / "sitl"), "min-altitude", "--bound", "--tau-ms", "30", "--reaction-ms", "30", "--during-reaction", "hold",
-        "--starts", "1", "--report", str(out), timeout=300,
+        "--starts", "1", "--fine-interval-ms", "10", "--report", str(out), timeout=300,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     m = re.search(r"lag 30 ms, reaction 30 ms: no controller saves it below (\d\.\d\d) m \(bound (\d\.\d{3}) m lost", r.stdout)
@@ -258,9 +264,11 @@ def test_sitl_min_altitude_from_the_bound(tmp_path):
     (row,) = json.loads(out.read_text())["min_altitude"]
     assert float(m.group(1)) == pytest.approx(row["min_altitude_m"], abs=0.005)
     assert row["min_altitude_m"] == pytest.approx(row["bound_altitude_loss_m"] + 0.10)  # the paper airframe's gear
-    assert 0.55 < row["bound_altitude_loss_m"] < 0.63  # 0.612 m measured
+    assert 0.60 < row["bound_altitude_loss_m"] < 0.70  # 0.686 m measured (0.612 m on the 1 ms grid)
     bad = run(str(BIN / "sitl"), "min-altitude", "--bound", "--tau-ms", "30,x", "--reaction-ms", "30")
     assert bad.returncode == 2 and "tau_ms = '30,x' is not a list of numbers" in bad.stderr, bad.stderr
+    bad = run(str(BIN / "sitl"), "min-altitude", "--bound", "--tau-ms", "30", "--reaction-ms", "30", "--fine-interval-ms", "0.5")
+    assert bad.returncode == 2 and "fine_interval_ms = 0.5 is out of range (allowed: 1..10 ms)" in bad.stderr, bad.stderr
     bad = run(str(BIN / "sitl"), "min-altitude", "--bound", "--reaction-ms", "30")
     assert bad.returncode == 2 and "tau_ms = None is missing (with --bound)" in bad.stderr, bad.stderr
 
@@ -282,6 +290,10 @@ def test_sitl_min_altitude_from_the_bound(tmp_path):
         ),
         (["sitl:scenarios/hover_transient.toml"], r"motor lag 0(\.0)? s up.*allowed > 0 s"),
         (["--tau-ms", "30", "--reaction-ms", "30", "--strategy", "quad"], r"invalid choice: 'quad'"),
+        (
+            ["--tau-ms", "30", "--reaction-ms", "30", "--fine-interval-ms", "20"],
+            r"fine_interval_ms = 20\.0 is out of range \(allowed: 1\.\.10 ms\)",
+        ),
     ],
 )
 def test_sitl_bound_refuses_bad_input_by_name(tmp_path, flags, match):

@@ -292,7 +292,7 @@ def solve(pr: Problem, guesses, max_iter: int = 1000, progress=None) -> list[Sol
     x_off[X_POS : X_POS + 3] = x0[X_POS : X_POS + 3]
     u_scale = wmax / tau_up
 
-    # an MX graph over the mapped SX intervals, expanded to one SX function for IPOPT (see opts)
+    # an MX graph over the mapped SX intervals, expanded to one SX function for IPOPT from 3 starts (see opts)
     Xs = ca.MX.sym("X", N_STATE, n + 1)  # scaled: x = x_off + xs_scale * Xs
     Us = ca.MX.sym("U", N_MOTORS, n)  # scaled: u = u_scale * Us
     s = ca.MX.sym("s")
@@ -334,7 +334,10 @@ def solve(pr: Problem, guesses, max_iter: int = 1000, progress=None) -> list[Sol
     V = ca.vertcat(ca.vec(Xs), ca.vec(Us), s, e)
     nlp = {"x": V, "f": s + effort + TERMINAL_WEIGHT_M * ca.sum1(e), "g": ca.vertcat(*g)}
     opts = {
-        "expand": True,  # SX: builds in about 20 s and 2 GB, then evaluates three times faster than MX
+        # SX builds in 20-30 s and 2 GB, then evaluates three times faster than MX (0.3 GB, built at
+        # once): the 1 ms grid's 2 s case took 88 s with SX, 103 s with MX from 3 starts, 40 s and 28 s
+        # from one (the even point is 2 starts)
+        "expand": len(guesses) >= 3,
         "ipopt.print_level": 0,
         "print_time": False,
         "ipopt.sb": "yes",
