@@ -34,7 +34,7 @@ check: lint
 	$(BIN)/python -m pytest -m "not slow" -q -n 2
 
 test: lint
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=25
 
 bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[bench]'

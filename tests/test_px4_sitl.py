@@ -298,6 +298,7 @@ async def _takeoff_to_hold(tel, act, altitude_m: float = 5.0) -> None:
     await _first(tel.subscribe_flight_mode, lambda m: m == FlightMode.HOLD, timeout=90.0)
 
 
+@pytest.mark.exclusive  # real time: the HIL physics fell 1204 steps behind beside another test (CI of 2ac0b5a: 0.219 m in wind)
 def test_healthy_takeoff_to_5_m_holds_within_20_cm_for_10_s_calm_and_in_wind(px4, mavsdk_system):
     rest_down_m = px4.sim_request({"cmd": "status"})["pos_ned_m"][2]
 
