@@ -58,6 +58,7 @@ def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle, motor):
     assert r["engagement_latency_ms"] is not None and r["engagement_latency_ms"] < 50.0, r
     assert r["engage_confirmed_ms"] is not None, "the script never said 'BRF: engaged'"
     assert r["daemon_aborted"] is None, r
+    assert not [s for s in r["second_failures"] if s["event"] == "second_failure_out_of_scope"], r  # no false 'failed too'
     # issue 9's acceptance, from the physics
     assert r["touchdown_speed_m_s"] <= 0.5, r
     assert r["touchdown_distance_m"] <= 0.5, r

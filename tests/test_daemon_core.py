@@ -453,7 +453,47 @@ def test_second_failure_out_of_scope_keeps_descending():
     m.on_status(True, True, 6, None, 0.1)
     acts = m.on_detection(detection(3), 0.2)
     assert isinstance(acts[0], ev.SecondFailureOutOfScope) and m.phase is Phase.LANDING
+    assert acts[0].gcs_text() == (ev.SEVERITY_EMERGENCY, "Failsafe: motor 3 failed too: cannot be flown")
     assert isinstance(m.on_sample(sample(10.02), 0.3)[-1], Override)
+
+
+def tilted(t, tilt_deg):
+    """A sample rolled by ``tilt_deg`` about body x."""
+    h = math.radians(tilt_deg) / 2.0
+    return Sample(
+        t,
+        int(round(t * 1e6)),
+        VehicleState((0.0, 0.0, -5.0), (0.0, 0.0, 0.0), (math.cos(h), math.sin(h), 0.0, 0.0), (0.0, 0.0, 0.0)),
+    )
+
+
+@pytest.mark.parametrize("first, second", [(a, b) for a in range(1, 5) for b in range(1, 5) if a != b])
+def test_a_second_failure_over_every_pair(first, second):
+    """The opposite motor failing too changes nothing (it is off already): the vehicle lands as a birotor.  A motor of
+    the flying pair (one rotor left, or two adjacent lost): the GCS hears at once; a false report alone never ends a
+    landing, so the descent goes on while the tilt stays below engage.unflyable_tilt_deg, and beyond it control goes
+    back to the autopilot."""
+    m = flying_machine()
+    m.on_detection(detection(first), 0.0)
+    m.on_status(True, True, 6, None, 0.1)
+    opposite = AIRFRAME.birotor(first).off_motors[1]
+    acts = m.on_detection(detection(second, t=10.01), 0.2)
+    if second == opposite:
+        assert kinds(acts) == ["SecondFailureSameAxis"] and acts[0].gcs_text() is None
+        for k, tilt in enumerate((30.0, 100.0, 170.0)):  # the transient's tilt is the controller's, not a verdict
+            assert isinstance(m.on_sample(tilted(10.02 + 0.01 * k, tilt), 0.3)[-1], Override)
+        assert m.phase is Phase.LANDING
+        return
+    assert kinds(acts) == ["SecondFailureOutOfScope"] and acts[0].gcs_text()[0] == ev.SEVERITY_EMERGENCY
+    limit = SETTINGS.engage.unflyable_tilt_deg
+    for k, tilt in enumerate((20.0, 60.0, limit - 0.5)):
+        assert isinstance(m.on_sample(tilted(10.02 + 0.01 * k, tilt), 0.3 + 0.01 * k)[-1], Override)
+    assert m.phase is Phase.LANDING
+    acts = m.on_sample(tilted(10.05, limit + 0.5), 0.35)
+    assert kinds(acts) == ["Unflyable", "Aborted", "Release"] and m.phase is Phase.ABORTED
+    assert acts[0].motors == [first, second] and acts[0].after_s == pytest.approx(0.04)
+    assert acts[1].gcs_text()[0] == ev.SEVERITY_CRITICAL and "cannot be flown" in acts[1].reason
+    assert m.on_detection(detection(opposite, t=10.06), 0.4) == []  # handed back: nothing more is acted on
 
 
 def test_leaving_offboard_hands_back():

@@ -199,6 +199,7 @@ class SecondFailureSameAxis(Event):
     name: ClassVar[str] = "second_failure_same_axis"
     motor: int
     note: str
+    time_s: float  # the report's time (vehicle clock)
 
 
 @dataclass(frozen=True)
@@ -207,9 +208,21 @@ class SecondFailureOutOfScope(Event):
     motor: int
     source: str
     note: str
+    time_s: float  # the report's time (vehicle clock)
 
     def gcs_text(self):
-        return SEVERITY_EMERGENCY, f"Failsafe: motor {self.motor} of the flying pair failed, descending"
+        return SEVERITY_EMERGENCY, f"Failsafe: motor {self.motor} failed too: cannot be flown"
+
+
+@dataclass(frozen=True)
+class Unflyable(Event):
+    """The loss of control after a second failure on the flying pair: the daemon stops fighting it (the
+    :class:`Aborted` that follows tells the GCS)."""
+
+    name: ClassVar[str] = "unflyable"
+    motors: list  # every failed motor, the first one first
+    tilt_deg: float
+    after_s: float  # from the second failure's report (vehicle clock)
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,10 @@
 * TOUCHDOWN: at ground contact the thrust ramps down, then the vehicle is disarmed.
 * DONE: control released; a new flight (armed again) returns to MONITORING.
 
-Edges: a second failure on the running pair is outside the method: it is logged and
-the best-effort descent goes on.  Stale telemetry gives a safe descent thrust
+Edges: a second failure on the running pair is outside the method: the GCS hears at
+once that it cannot be flown, and the descent goes on until the thrust axis tilts beyond
+``engage.unflyable_tilt_deg``; that confirms it, and control goes back to the autopilot
+(a false report alone never ends a landing).  A failure of the opposite motor changes nothing.  Stale telemetry gives a safe descent thrust
 computed from the airframe, never a frozen last command.
 
 Every entry point takes the wall time ``now_s`` (monotonic, for timeouts only) and
@@ -45,6 +47,7 @@ from failsafe.core.prediction import StatePredictor
 from failsafe.core.settings import FailsafeSettings
 from failsafe.core.telemetry import Sample
 from failsafe.model.airframe import Airframe
+from failsafe.model.rotation import tilt_deg
 
 # The machine knows no autopilot.  The adapter (failsafe/adapters/) tells it whether the companion
 # flies the vehicle now (Status.companion: PX4 in OFFBOARD, the ArduPilot Lua script engaged) and
@@ -173,6 +176,7 @@ class FailsafeMachine:
 
     def _reset_flight(self) -> None:
         self.detection: Detection | None = None
+        self.second_failure: Detection | None = None  # the first one reported on the flying pair
         self.controller = None
         self.birotor = None
         self.landing: LandingPlan | None = None
@@ -321,9 +325,12 @@ class FailsafeMachine:
             return self._engage(det, now_s)
         if self.phase in ACTIVE_PHASES:
             if det.motor in self.birotor.off_motors:
-                return [ev.SecondFailureSameAxis(det.motor, "already off; no change")]
-            note = "a motor of the flying pair failed: outside the birotor method; continuing the best-effort descent"
-            return [ev.SecondFailureOutOfScope(det.motor, det.source, note)]
+                return [ev.SecondFailureSameAxis(det.motor, "already off; no change", det.time_s)]
+            if self.second_failure is None:
+                self.second_failure = det
+            note = (f"a motor of the flying pair failed: outside the birotor method; the descent goes on until the tilt "
+                    f"exceeds engage.unflyable_tilt_deg {self.s.engage.unflyable_tilt_deg:g} deg, then control goes back to the autopilot")  # fmt: skip
+            return [ev.SecondFailureOutOfScope(det.motor, det.source, note, det.time_s)]
         return []
 
     def _engage(self, det: Detection, now_s: float) -> list:
@@ -383,6 +390,14 @@ class FailsafeMachine:
             # before its first sample: it then plans from the next one all the same)
             self.engage_time_s = sample.time_s
             self.engage_pos_ned_m = sample.state.pos_ned_m
+        if self.second_failure is not None and self.phase in ACTIVE_PHASES:
+            tilt = tilt_deg(sample.state.quat_wxyz)
+            if tilt > self.s.engage.unflyable_tilt_deg:
+                first, second = self.detection.motor, self.second_failure.motor
+                after_s = sample.time_s - self.second_failure.time_s
+                why = (f"motors {first} and {second} lost, tilt {tilt:.0f} deg {after_s:.2f} s after the second: "
+                       "cannot be flown, control back to the autopilot")  # fmt: skip
+                return acts + [ev.Unflyable([first, second], round(tilt, 1), round(after_s, 3))] + self._abort(why)
         if self.phase is Phase.ENGAGING:
             handshake = self.tick(now_s)  # a retry goes behind this sample's override
             if self.phase is not Phase.ENGAGING:

@@ -156,6 +156,9 @@ class EngageSettings:
     # after a COMMAND_ACK confirmed the mode, a HEARTBEAT still showing the old one this soon is PX4's older state,
     # not the pilot leaving: asked again, not handed back (until a HEARTBEAT has shown the companion's mode)
     ack_heartbeat_grace_s: float = spec(default=1.5, ge=0.0, le=10.0, unit="s")
+    # after a second failure on the flying pair is reported, a thrust axis tilted beyond this confirms that the
+    # vehicle cannot be flown: control goes back to the autopilot (a false report alone never ends a landing)
+    unflyable_tilt_deg: float = spec(default=90.0, ge=45.0, le=180.0, unit="deg")
 
 
 @dataclass(frozen=True)

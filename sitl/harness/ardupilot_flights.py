@@ -261,6 +261,12 @@ def fly_failure(
         out["script_texts"] = texts[-4:]
         ab = daemon.first("aborted")
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
+        # a single failure: any second one the daemon heard of is false (the opposite motor's is harmless)
+        out["second_failures"] = [
+            {"event": e["event"], "motor": e.get("motor"), "source": e.get("source")}
+            for _, e in list(daemon.events)
+            if e.get("event") in ("second_failure_out_of_scope", "second_failure_same_axis")
+        ]
         conf = daemon.first("control_confirmed")
         out["engage_confirmed_ms"] = None if conf is None else conf[1].get("engage_time_ms")
         time.sleep(1.0)  # at rest: the daemon is done, the motors are stopped

@@ -120,6 +120,15 @@ def check_honoured(sc: Scenario) -> None:
     if sc.start.reaction != "autopilot":
         raise LoopbackError(f"{src}: start.reaction = {sc.start.reaction!r} cannot be flown in loopback: the SITL's own "
                             "autopilot flies until the daemon engages (allowed: 'autopilot')")  # fmt: skip
+    second = lb.second_failed_motor
+    if second is not None and second == sc.failed_motor:
+        raise LoopbackError(f"{src}: [loopback] second_failed_motor = {second} is failed_motor (allowed: another motor, 1-4)")
+    if second is not None and lb.start == "air" and lb.second_inject_after_s != 0.0:
+        raise LoopbackError(f"{src}: [loopback] second_inject_after_s = {lb.second_inject_after_s} with an air start, whose "
+                            "motors fail at the start (allowed: 0, both together; a ground start injects it later)")  # fmt: skip
+    if second is not None and lb.start == "ground" and lb.second_inject_after_s < sc.control_period_s:
+        raise LoopbackError(f"{src}: [loopback] second_inject_after_s = {lb.second_inject_after_s} s from a ground start "
+                            f"(allowed: >= control_period_s {sc.control_period_s} s after the first injection)")  # fmt: skip
     if lb.start == "ground":
         st = sc.start
         for name in ("vel_ned_m_s", "omega_frd_rad_s"):
@@ -192,14 +201,15 @@ def sitl_config(sc: Scenario, ports: Ports, out: Path, *, holds: bool = False) -
             "vel_ned_m_s": list(st.vel_ned_m_s),
             "euler_deg": list(st.euler_deg),
             "omega_frd_rad_s": list(st.omega_frd_rad_s),
-            "failed_motors": [sc.failed_motor],
+            "failed_motors": [sc.failed_motor] + ([lb.second_failed_motor] if lb.second_failed_motor else []),
             "failure_kind": lb.failure_kind,
         }
     else:
         cfg["start"] = {"kind": "ground", "pos_ned_m": [sc.start.pos_ned_m[0], sc.start.pos_ned_m[1], 0.0]}
         if holds:
-            _set(cfg, "clock.holds", [{"t_s": 0.0, "until_command": MAV_CMD_NAV_TAKEOFF},
-                                      {"t_s": lb.inject_at_s, "until_command": MAV_CMD_INJECT_FAILURE}])  # fmt: skip
+            injections = [lb.inject_at_s] + ([lb.inject_at_s + lb.second_inject_after_s] if lb.second_failed_motor else [])
+            _set(cfg, "clock.holds", [{"t_s": 0.0, "until_command": MAV_CMD_NAV_TAKEOFF}]
+                 + [{"t_s": t, "until_command": MAV_CMD_INJECT_FAILURE} for t in injections])  # fmt: skip
     for key, value in _flatten("", lb.sitl or {}):
         _set(cfg, key, value)
     path = out / "sitl.toml"
@@ -366,11 +376,19 @@ async def fly_up(url: str, altitude_m: float, settle_s: float, timeout_s: float,
             await asyncio.sleep(0.05)
 
 
-def _log_has(path: Path, text: str) -> bool:
+def _log_has(path: Path, text: str, times: int = 1) -> bool:
     try:
-        return text in path.read_text()
+        return path.read_text().count(text) >= times
     except FileNotFoundError:
         return False
+
+
+def _inject(motor: int, ports: Ports, progress) -> None:
+    r = subprocess.run([str(BIN / "failsafe"), "inject", "--motor", str(motor), "--kind", "off",
+                        "--connect", f"udpin://127.0.0.1:{ports.gcs_client}"], capture_output=True, text=True, timeout=60)  # fmt: skip
+    progress(f"  failsafe inject --motor {motor}: {r.stdout.strip() or r.stderr.strip().splitlines()[-1]}")
+    if r.returncode != 0:
+        raise LoopbackError(f"failure injection refused: {r.stderr.strip()[-300:]}")
 
 
 def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, progress=print,
@@ -414,11 +432,17 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
             run_keeping_sigint(
                 fly_up(f"udpin://127.0.0.1:{ports.gcs_client}", lb.takeoff_altitude_m, lb.settle_s, lb.timeout_s, progress, held)
             )
-            r = subprocess.run([str(BIN / "failsafe"), "inject", "--motor", str(sc.failed_motor), "--kind", "off",
-                                "--connect", f"udpin://127.0.0.1:{ports.gcs_client}"], capture_output=True, text=True, timeout=60)  # fmt: skip
-            progress(f"  failsafe inject --motor {sc.failed_motor}: {r.stdout.strip() or r.stderr.strip().splitlines()[-1]}")
-            if r.returncode != 0:
-                raise LoopbackError(f"failure injection refused: {r.stderr.strip()[-300:]}")
+            _inject(sc.failed_motor, ports, progress)
+            if lb.second_failed_motor is not None:
+                if lockstep:  # sim time stops at the second hold until the second injection
+                    while not _log_has(out / "sitl.log", HOLD_LINE, 2):
+                        _check_alive(sitl, fs, out)
+                        if time.monotonic() > deadline:
+                            raise LoopbackError("the SITL did not reach the second injection's hold")
+                        time.sleep(0.01)
+                else:
+                    time.sleep(lb.second_inject_after_s)
+                _inject(lb.second_failed_motor, ports, progress)
         last_note = time.monotonic()
         finished = None
         blackout_at = None  # wall time the relay's blackout is due ([loopback.link] blackout_s)
@@ -431,7 +455,7 @@ def run_loopback(sc: Scenario, out_dir: str | Path, *, lockstep: bool = True, pr
                 if e["event"] == "planned" and relay is not None and lb.link.blackout_s > 0 and blackout_at is None:
                     blackout_at = time.monotonic() + lb.link.blackout_after_plan_s
                 if e["event"] in ("detected", "engaging", "planned", "control_confirmed", "touchdown", "done", "aborted",
-                                  "second_failure_out_of_scope", "telemetry_stale", "plan_fallback"):  # fmt: skip
+                                  "second_failure_out_of_scope", "second_failure_same_axis", "unflyable", "telemetry_stale", "plan_fallback"):  # fmt: skip
                     extra = {k: e[k] for k in ("motor", "source", "duration_s", "vertical_speed_m_s", "reason") if k in e}
                     progress(f"  t={e.get('sim_time_s') or 0:7.2f} s  {e['event']:<20} {extra if extra else ''}")
                 if e["event"] in ("done", "aborted"):

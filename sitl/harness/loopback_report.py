@@ -69,6 +69,19 @@ def build_loopback_report(sc: Scenario, out: Path, tail, finished: str, wall_tim
     offset = (planned["start_pos_ned_m"][2] - z_inject) if planned else 0.0
     sink = a["pos_ned_m"][tracked][:, 2] - a["ref_pos_ned_m"][tracked][:, 2] + offset if len(t) else np.array([])
     applied = srep.get("offboard", {}).get("first_applied_t_s")
+    second = None
+    if sc.loopback.second_failed_motor is not None:
+        # the daemon's word on the second failure, and how long after it failed (sim time)
+        said = tail.first("second_failure_out_of_scope") or tail.first("second_failure_same_axis")
+        t_second = failures[1]["t_s"] if len(failures) > 1 else t_inject
+        unflyable = tail.first("unflyable")
+        second = {
+            "motor": sc.loopback.second_failed_motor,
+            "failed_at_s": t_second,
+            "event": said["event"] if said else None,
+            "reported_after_ms": (said["time_s"] - t_second) * 1e3 if said else float("nan"),
+            "unflyable_after_ms": (said["time_s"] + unflyable["after_s"] - t_second) * 1e3 if said and unflyable else None,
+        }
     report = {
         "scenario": sc.name,
         "controller": sc.controller,
@@ -88,6 +101,7 @@ def build_loopback_report(sc: Scenario, out: Path, tail, finished: str, wall_tim
         "wall_time_s": wall_time_s,
         "seed": sc.seed,
         "failed_motor": sc.failed_motor,
+        "second_failure": second,
         "daemon_result": finished,
     }
     return report, rec

@@ -136,6 +136,8 @@ class LoopbackSpec:
     ``failsafe`` and ``sitl`` hold dotted overrides of failsafe/data/failsafe.toml and
     sitl/data/sitl.toml (checked when those load).
     ``link`` puts the impairment relay on the onboard link (:class:`LinkSpec`).
+    ``second_failed_motor`` fails too: with an air start at the start (both together), with a ground
+    start ``second_inject_after_s`` after the first injection (lockstep: a second hold there).
     """
 
     start: str = spec(choices=("air", "ground"))
@@ -147,6 +149,8 @@ class LoopbackSpec:
     failsafe: dict | None = spec(default=None)
     sitl: dict | None = spec(default=None)
     link: LinkSpec | None = spec(default=None)
+    second_failed_motor: int | None = spec(ge=1, le=4, default=None)
+    second_inject_after_s: float = spec(ge=0.0, le=60.0, unit="s sim", default=0.0)
 
 
 @dataclass(frozen=True)
