@@ -41,13 +41,17 @@ class Companion:
         )
         self.conn.wait_heartbeat(timeout=30)
 
-    def send(self, controls, *, sysid: int = COMPANION[0], compid: int = COMPANION[1]) -> int:
-        """One command; returns the monotonic ns just before it went on the wire."""
+    def send(
+        self, controls, *, sysid: int = COMPANION[0], compid: int = COMPANION[1], time_usec=0, target=(1, 1), group=0
+    ) -> int:
+        """One command (``time_usec`` a number or a function of nothing); returns the monotonic ns just before
+        it went on the wire."""
         mav = self.conn.mav
         mav.srcSystem, mav.srcComponent = sysid, compid
         c = list(controls) + [0.0] * (8 - len(controls))
+        stamp = time_usec() if callable(time_usec) else time_usec
         t = time.monotonic_ns()
-        mav.set_actuator_control_target_send(0, 0, 1, 1, c)
+        mav.set_actuator_control_target_send(stamp, group, target[0], target[1], c)
         return t
 
     def stream(self, controls, seconds: float, rate_hz: float = 100.0, **kw) -> tuple[int, int]:
@@ -171,6 +175,106 @@ def test_script_ignores_commands_from_another_system(armed_on_ground):
     assert not any("BRF: engaged" in t for t in texts), texts
     for pwm in ([1200, 1000, 1200, 1200], [1200, 1200, 2000, 1200]):
         assert not sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t0, "pwm_us": pwm, "tolerance_us": 1})["found"]
+
+
+def _boot_us(gcs):
+    """A stamp on the autopilot's boot clock: its latest ATTITUDE's time_boot_ms (streamed at 50 Hz) plus the
+    wall time since it came."""
+    m = gcs.message("ATTITUDE")
+    assert m is not None, "no ATTITUDE on the GCS link"
+    return int(m.time_boot_ms * 1000 + (time.time() - m._timestamp) * 1e6)
+
+
+def _servo_rows(sitl, since_ns: int, page: int = 400) -> list:
+    """Every frame the physics got since ``since_ns``, in pages that fit one control datagram."""
+    rows = []
+    while True:
+        part = sitl.backend_request({"cmd": "servo_log", "since_mono_ns": since_ns, "limit": page})["rows"]
+        rows += part
+        if len(part) < page:
+            return rows
+        since_ns = part[-1][0] + 1
+
+
+def test_script_refuses_stale_replayed_and_misaddressed_commands(armed_on_ground):
+    """BRF_MAX_AGE_MS: a command stamped 3 s before the autopilot's clock is refused; addressed to another system,
+    component or control group, too; and within an engagement an older stamp than the newest applied (an old command
+    replayed into the live stream) never reaches the motors while the live stream does."""
+    sitl, gcs, comp = armed_on_ground
+    gcs.request_interval(30, 50.0)  # ATTITUDE, for the boot clock
+    gcs.wait(lambda: gcs.message("ATTITUDE") is not None, 5.0, "ATTITUDE")
+    assert gcs.get_param("BRF_MAX_AGE_MS") == 500
+    live, old = (0.21, 0.25, 0.29, 0.33), (0.33, 0.29, 0.25, 0.21)
+    t0, _ = comp.stream(old, 0.4, time_usec=lambda: _boot_us(gcs) - 3_000_000)
+    comp.stream(old, 0.2, target=(2, 1))
+    comp.stream(old, 0.2, target=(1, 5))
+    comp.stream(old, 0.2, group=1)
+    assert not sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t0, "pwm_us": pwm_of(old), "tolerance_us": 1})[
+        "found"
+    ]
+    assert not any("BRF: engaged" in t for w, t in gcs.texts if w > t0 * 1e-9), gcs.texts[-5:]
+    # the live stream engages; each period the old command follows it, stamped 200 ms earlier (fresh enough)
+    t1 = time.monotonic_ns()
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        now_us = _boot_us(gcs)
+        comp.send(live, time_usec=now_us)
+        comp.send(old, time_usec=now_us - 200_000)
+        comp.conn.recv_match(blocking=False)
+        time.sleep(0.01)
+    assert sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t1, "pwm_us": pwm_of(live), "tolerance_us": 1})["found"]
+    assert not sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t1, "pwm_us": pwm_of(old), "tolerance_us": 1})[
+        "found"
+    ]
+    gcs.wait_text(r"BRF: released", 5.0, since=t1 * 1e-9)
+    # the rejections are reported at most every 5 s; the last ones were the replays
+    said = gcs.wait_text(r"BRF: ignored \d+, last replayed, \d+ us old", 6.0, since=t1 * 1e-9)
+    RESULTS["script_replay_text"] = said
+
+
+def test_script_survives_100k_fuzzed_datagrams_and_applies_nothing_from_another_system(armed_on_ground):
+    """80,000 SET_ACTUATOR_CONTROL_TARGET from other system/component ids (random controls, NaN and inf among them,
+    random stamps and targets) and 20,000 datagrams of random bytes on the companion's port: ArduCopter and the
+    script keep running, no output leaves ArduPilot's own armed idle, nothing engages; then the companion's command
+    is applied as before."""
+    import random
+
+    sitl, gcs, comp = armed_on_ground
+    rng = random.Random(20)
+    mav = comp.conn.mav
+    specials = (float("nan"), float("inf"), -float("inf"), -1.0, 2.0, 0.0, 1.0)
+    t0 = time.monotonic_ns()
+    sent = 0
+    for k in range(100_000):
+        if k % 5 == 4:
+            comp.conn.write(rng.randbytes(rng.randrange(1, 300)))  # from the companion's own address
+        else:
+            sysid, compid = rng.randrange(1, 256), rng.randrange(0, 256)
+            if (sysid, compid) == COMPANION:
+                compid = 190
+            mav.srcSystem, mav.srcComponent = sysid, compid
+            c = [rng.choice(specials) if rng.random() < 0.2 else rng.random() for _ in range(8)]
+            mav.set_actuator_control_target_send(
+                rng.randrange(0, 2**63), rng.choice((0, 0, 1, 2)), rng.choice((1, 1, 0, 2)), rng.choice((1, 0, 5)), c
+            )
+        sent += 1
+        if k % 500 == 499:
+            time.sleep(0.02)  # about 25,000 a second: the port's queue, not the sender, is the limit
+    t_end = time.monotonic_ns()
+    mav.srcSystem, mav.srcComponent = COMPANION
+    rows = _servo_rows(sitl, t0)
+    assert rows and rows[-1][0] >= t_end - 200_000_000, "the physics saw no frames through the fuzz"
+    high = [r for r in rows if any(p >= 1200 for p in r[3])]
+    assert not high, high[:3]  # ArduPilot's own armed idle throughout: no foreign command applied
+    assert not any("BRF: engaged" in t for w, t in gcs.texts if w > t0 * 1e-9)
+    t1 = time.monotonic()
+    gcs.wait(lambda: any(w > t1 for w, _ in gcs.named.get("BRF_HZ", [])), 5.0, "BRF_HZ after the fuzz (the script runs)")
+    cmd = (0.23, 0.23, 0.23, 0.23)
+    t2, _ = comp.stream(cmd, 0.3)
+    assert sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t2, "pwm_us": pwm_of(cmd), "tolerance_us": 1})["found"]
+    gcs.wait_text(r"BRF: released", 5.0, since=t2 * 1e-9)
+    RESULTS["fuzz_datagrams"] = sent
+    RESULTS["fuzz_wall_s"] = (t_end - t0) * 1e-9
 
 
 def test_script_pwm_follows_the_companion_and_reverts_within_its_timeout(armed_on_ground):

@@ -13,6 +13,12 @@
     * only from the companion BRF_SYSID / BRF_COMPID and addressed to this vehicle; anything else is
       counted and ignored (reported in STATUSTEXT at most every 5 s);
     * NaN, infinite or out-of-range controls reject the whole message (never applied);
+    * a stamped command (time_usec > 0: the vehicle sample it answers, on this autopilot's boot clock) more
+      than BRF_MAX_AGE_MS from the autopilot's clock is refused (a replay from earlier in the flight or from
+      another boot), and so is one older than the newest applied in this engagement (an old command replayed
+      into the live stream); an unstamped one (0: the daemon's first, before it has a sample) is taken only
+      until the first stamped command of an engagement.  MAVLink 2 signing on the companion's port is what
+      authenticates the sender; these rules bound what a replay can do without it;
     * the first valid command while armed engages (STATUSTEXT); commands are applied only while armed
       and not in emergency stop: a disarm (the pilot's, or ArduPilot's at touchdown) or an E-stop
       while engaged sets the outputs to MOT_PWM_MIN at once and releases; each command is applied with
@@ -80,6 +86,15 @@ local BRF_TIMEOUT_MS = add(4, "TIMEOUT_MS", 100)
   // @User: Advanced
 --]]
 local BRF_PERIOD_MS = add(5, "PERIOD_MS", 1)
+--[[
+  // @Param: BRF_MAX_AGE_MS
+  // @DisplayName: Birotor failsafe command age limit
+  // @Description: A stamped command (time_usec, the vehicle sample it answers) further than this from the autopilot's clock is refused as a replay
+  // @Units: ms
+  // @Range: 50 5000
+  // @User: Advanced
+--]]
+local BRF_MAX_AGE_MS = add(6, "MAX_AGE_MS", 500)
 
 mavlink:init(8, 1)
 assert(mavlink:register_rx_msgid(MSGID), "BRF: could not register message 139")
@@ -102,6 +117,7 @@ end
 local engaged = false
 local saved = {}
 local last_cmd_ms = 0
+local newest_us = 0 -- the newest time_usec applied in this engagement (0: none stamped yet)
 local loops, cmds, rejected, last_report_ms, last_reject_text_ms = 0, 0, 0, 0, 0
 local last_reason = ""
 
@@ -123,6 +139,7 @@ local function engage(sysid, compid)
 end
 
 local function restore()
+  newest_us = 0
   if saved.crash ~= nil then
     param:set("FS_CRASH_CHECK", saved.crash)
   end
@@ -184,6 +201,18 @@ local function handle(msg)
       return reject(string.format("controls[%d] %s", i - 1, tostring(v)))
     end
   end
+  local t_us = string.unpack("<i8", msg, 13)
+  if t_us ~= 0 then
+    local age_ms = millis():toint() - t_us // 1000
+    if math.abs(age_ms) > BRF_MAX_AGE_MS:get() then
+      return reject(string.format("stale by %d ms", age_ms))
+    end
+    if t_us < newest_us then
+      return reject(string.format("replayed, %d us old", newest_us - t_us))
+    end
+  elseif newest_us ~= 0 then
+    return reject("unstamped after stamped")
+  end
   if not arming:is_armed() or SRV_Channels:get_emergency_stop() then
     return reject(arming:is_armed() and "E-stop" or "not armed")
   end
@@ -196,6 +225,9 @@ local function handle(msg)
     if motor_chan[i] ~= nil then
       SRV_Channels:set_output_pwm_chan_timeout(motor_chan[i], math.floor(lo + c[i] * (hi - lo) + 0.5), timeout)
     end
+  end
+  if t_us > newest_us then
+    newest_us = t_us
   end
   cmds = cmds + 1
   last_cmd_ms = millis():toint()
