@@ -353,7 +353,7 @@ def cmd_montecarlo(args) -> int:
     if lb:
         print(f"loopback: {lb['agree']}/{lb['runs']} cases agree with offline (landed or not): both landed {lb['both_landed']}, "
               f"offline only {lb['offline_only_landed']}, loopback only {lb['loopback_only_landed']}, neither {lb['neither_landed']}, "
-              f"errors {lb['errors']}")  # fmt: skip
+              f"errors {lb['errors']}; false second failures {lb['false_second_failures']}")  # fmt: skip
         print(
             "  run  clock      offline   loopback  detection ms (offline est. / loopback)  altitude lost m (offline / loopback)"
         )

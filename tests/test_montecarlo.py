@@ -187,6 +187,8 @@ def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     assert row["loopback_detected_motor"] == row["failed_motor"], row  # the daemon's own detector, no ESC telemetry
     assert 0.0 < row["loopback_detection_latency_ms"] <= 500.0
     assert row["relay_dropped_to_daemon"] > 0  # the drawn loss is on the relay
+    assert row["false_second_failures"] == [] and lb["false_second_failures"] == 0  # one motor failed, one reported
+    assert "false second failures 0" in r.stdout
     assert (
         lb["runs"] == 1 and lb["both_landed"] + lb["offline_only_landed"] + lb["loopback_only_landed"] + lb["neither_landed"] == 1
     )
@@ -196,7 +198,6 @@ def test_cli_loopback_flies_a_drawn_case_with_the_real_processes(tmp_path):
     assert json.dumps(build_report(plain, 1, data["failed_cases"]), sort_keys=True) == json.dumps(data, sort_keys=True)
 
 
-@pytest.mark.exclusive  # full-core solves: off the cores of the real-time tests
 @pytest.mark.slow
 def test_cli_bound_says_which_cases_were_survivable(tmp_path):
     """`sitl montecarlo --bound K` (docs/sitl.md): the bound of one drawn case, classified, in the

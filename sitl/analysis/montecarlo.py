@@ -390,8 +390,11 @@ def run_loopback_case(seed: int, index: int, offline_row: dict, out_dir: Path, p
     tail = EventTail(run_dir / "failsafe.jsonl")
     tail.poll()
     detected = tail.first("detected")
+    # one motor failed: a second failure the daemon heard of on the flying pair is false
+    false_second = [e.get("motor") for e in tail.events if e.get("event") == "second_failure_out_of_scope"]
     row.update(
         failed_motor=c["failed_motor"],
+        false_second_failures=false_second,
         loopback_detected_motor=detected["motor"] if detected else None,
         loopback_detection_source=detected.get("source") if detected else None,
         loopback_outcome=report["outcome"],
@@ -422,6 +425,8 @@ def loopback_section(rows: list[dict]) -> dict:
         "loopback_only_landed": sum(b and not a for a, b in zip(off, lb)),
         "neither_landed": sum(not a and not b for a, b in zip(off, lb)),
         "errors": sum(r["loopback_outcome"] == "error" for r in rows),
+        # single failures: a 'failed too' on the flying pair is a false alarm (its GCS text says 'cannot be flown')
+        "false_second_failures": sum(len(r.get("false_second_failures", [])) for r in rows),
         "method": LOOPBACK_METHOD,
         "cases": rows,
     }
