@@ -61,6 +61,7 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     assert r["control_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
     assert r["applied_after_detection_sim_ms"] is not None and r["applied_after_detection_sim_ms"] < 60.0, r
     assert r["daemon_aborted"] is None, r
+    assert r["dds_other_publisher"] is None and r["second_failure_out_of_scope"] is None, r
     assert r["vehicle_config"] is not None and r["vehicle_config"]["event"] == "vehicle_config_checked", r["vehicle_config"]
     assert r["ok"], (f"landing acceptance not met on PX4: {r['touchdown_speed_m_s']:.2f} m/s, {r['touchdown_tilt_deg']:.0f} deg, "
                      f"{r['touchdown_distance_m']:.2f} m ({r['touchdown_outcome']}), {r['rest_tilt_deg']:.0f} deg at rest")  # fmt: skip

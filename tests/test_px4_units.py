@@ -266,3 +266,57 @@ def test_a_closed_dds_transport_frees_its_domain_while_still_referenced():
     finally:
         second.close()
     assert first.participant is not None  # the object lives on; its DDS entities are gone
+
+
+def test_another_publisher_on_our_dds_command_topic_is_said_to_the_gcs_and_its_end_logged(tmp_path):
+    """A real Cyclone participant on loopback (no PX4): a second writer on fmu/in/actuator_motors (a second companion,
+    a ROS 2 node, a replay) is matched within a second; the daemon's check logs dds_other_publisher and sends its
+    CRITICAL STATUSTEXT once (again only after BLIND_REPEAT_S), and logs its end when the writer goes."""
+    import gc
+    import io
+    import time
+
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.topic import Topic
+    from pymavlink.dialects.v20 import common
+
+    from failsafe.daemon import policy as p
+    from failsafe.daemon.dds import TOPICS_IN
+    from failsafe.daemon.eventlog import EventLog
+    from failsafe.daemon.service import FailsafeService
+    from failsafe.daemon.tlog import TlogWriter
+
+    svc = FailsafeService(_dds_settings(domain_id=228, namespace="px4_98"), connect="udpin://127.0.0.1:9",
+                          log=EventLog("json", io.StringIO()), tlog_path=tmp_path / "t.tlog")  # fmt: skip
+    svc.tlog = TlogWriter(tmp_path / "t.tlog")
+    try:
+        svc.execute(svc.core.start(0.0))
+        svc.core.peer = ("127.0.0.1", 9)  # a vehicle link, so that the STATUSTEXT has somewhere to go
+        assert svc._dds_publishers(1.0) == []  # alone on its topics
+        other = DomainParticipant(228)
+        writer = DataWriter(other, Topic(other, "rt/px4_98/fmu/in/actuator_motors", TOPICS_IN["actuator_motors"]))
+        deadline = time.monotonic() + 5.0
+        while not (found := svc.dds.other_publishers())["rt/px4_98/fmu/in/actuator_motors"]:
+            assert time.monotonic() < deadline, found
+            time.sleep(0.05)
+        acts = svc._dds_publishers(2.0)
+        (log,) = [a for a in acts if isinstance(a, p.Log)]
+        assert log.name == "dds_other_publisher" and log.fields["topic"] == "rt/px4_98/fmu/in/actuator_motors"
+        assert log.fields["publishers"] == 1
+        mav = common.MAVLink(None)
+        texts = [m.text for a in acts if isinstance(a, p.Send) for f in a.frames for m in (mav.parse_buffer(f) or [])
+                 if m.get_type() == "STATUSTEXT"]  # fmt: skip
+        assert texts == ["Failsafe: another DDS publisher on actuator_motors"], texts
+        assert svc._dds_publishers(3.0) == []  # said once, not every second
+        del writer, other
+        gc.collect()
+        deadline = time.monotonic() + 5.0
+        while svc.dds.other_publishers()["rt/px4_98/fmu/in/actuator_motors"]:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        (log,) = [a for a in svc._dds_publishers(4.0) if isinstance(a, p.Log)]
+        assert log.name == "dds_other_publisher_cleared"
+    finally:
+        svc._use_transport("mavlink")
+        svc.tlog.close()

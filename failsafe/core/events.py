@@ -285,6 +285,19 @@ class NoVehicle(Event):
 
 
 @dataclass(frozen=True)
+class OtherDdsPublisher(Event):
+    """Another writer on a DDS topic the daemon commands PX4 on: PX4 takes every publisher's samples, so the
+    vehicle may get motor commands or offboard heartbeats that are not ours."""
+
+    name: ClassVar[str] = "dds_other_publisher"
+    topic: str
+    publishers: int
+
+    def gcs_text(self):
+        return SEVERITY_CRITICAL, f"Failsafe: another DDS publisher on {self.topic.rsplit('/', 1)[-1]}"
+
+
+@dataclass(frozen=True)
 class NoEscTelemetry(Event):
     """No ESC_STATUS or ESC_INFO: only the IMU model detector (when it is on) can tell a lost motor."""
 

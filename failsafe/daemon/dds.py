@@ -56,6 +56,9 @@ LOOPBACK_CONFIG = (
 )
 
 
+WATCHED_TOPICS = ("actuator_motors", "offboard_control_mode")  # our command topics: another writer there is not us
+
+
 class DdsInputError(ValueError):
     """A motor command or a setting out of its allowed range."""
 
@@ -122,10 +125,10 @@ class Px4DdsTransport:
         self.participant = DomainParticipant(domain_id)
         wq = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(1))
         rq = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(8))
-        self._writers = {
-            name: DataWriter(self.participant, Topic(self.participant, self.prefix_in + name, typ), qos=wq)
-            for name, typ in TOPICS_IN.items()
-        }
+        topics_in = {name: Topic(self.participant, self.prefix_in + name, typ) for name, typ in TOPICS_IN.items()}
+        self._writers = {name: DataWriter(self.participant, topic, qos=wq) for name, topic in topics_in.items()}
+        # readers of our own command topics, to see who else publishes there (PX4 takes every publisher's samples)
+        self._watch = {name: DataReader(self.participant, topics_in[name], qos=rq) for name in WATCHED_TOPICS}
         self._readers = {
             name: DataReader(self.participant, Topic(self.participant, self.prefix_out + name, typ), qos=rq)
             for name, typ in TOPICS_OUT.items()
@@ -235,6 +238,16 @@ class Px4DdsTransport:
         self.state.acks += self._take("vehicle_command_ack")
         return self.state
 
+    def other_publishers(self) -> dict[str, int]:
+        """Per command topic we publish (actuator_motors, offboard_control_mode), how many other writers are
+        matched on it: a second companion, a ROS 2 node or a replay would give PX4 commands that are not ours."""
+        out = {}
+        for name, reader in self._watch.items():
+            ours = self._writers[name].instance_handle
+            out[self.prefix_in + name] = len(set(reader.get_matched_publications()) - {ours})
+            reader.take(N=64)  # its samples are not read, only its matches: keep its queue empty
+        return out
+
     def matched_px4(self) -> dict[str, bool]:
         """Whether PX4 (through the agent) is matched on each of our topics (discovery done)."""
         out = {}
@@ -257,8 +270,8 @@ class Px4DdsTransport:
         domain in DDS, so that another transport on the same domain id can start in this process
         even while this object is still referenced (a traceback holds it)."""
         self.stop_offboard_heartbeat()
-        entities = [*self._readers.values(), *self._writers.values(), self.participant, self._domain]
-        self._readers, self._writers, self._domain = {}, {}, None
+        entities = [*self._watch.values(), *self._readers.values(), *self._writers.values(), self.participant, self._domain]
+        self._watch, self._readers, self._writers, self._domain = {}, {}, {}, None
         for ent in entities:
             if ent is not None:
                 # cyclonedds-python has no public delete: its finaliser is dds_delete, and it

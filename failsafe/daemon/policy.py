@@ -310,6 +310,22 @@ class DaemonCore:
                 self._log(f"{name}_cleared")
         return self._end()
 
+    def dds_publishers(self, others: dict[str, int], now_s: float) -> list:
+        """The DDS transport's count of other writers on each command topic (``Px4DdsTransport.other_publishers``):
+        the first on a topic is an event and a CRITICAL GCS text (repeated every BLIND_REPEAT_S while it lasts),
+        its end is logged."""
+        self._begin()
+        for topic, n in others.items():
+            key = f"dds_other_publisher:{topic}"
+            if n > 0:
+                last = self.blind_warned.get(key)
+                if last is None or now_s - last >= BLIND_REPEAT_S:
+                    self.blind_warned[key] = now_s
+                    self._act([ev.OtherDdsPublisher(topic, n)], now_s)
+            elif self.blind_warned.pop(key, None) is not None:
+                self._log("dds_other_publisher_cleared", topic=topic)
+        return self._end()
+
     def probe_link(self, now_s: float, stamp_ns: int) -> list:
         """A TIMESYNC round-trip probe; when the loop needs more delay than the controllers were designed
         for (three probes running), a :class:`Redesign` for it (while monitoring only)."""

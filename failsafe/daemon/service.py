@@ -206,6 +206,7 @@ class FailsafeService:
                 tg.create_task(self._watchdog_task(), name="sd-watchdog"),
                 tg.create_task(self._every(1.0, self.core.blind_check), name="blind-warnings"),
                 tg.create_task(self._link_delay_task(), name="link-delay-probe"),
+                tg.create_task(self._every(1.0, self._dds_publishers), name="dds-publishers"),
             ]
             if self.fast_path is not None:
                 tasks.append(tg.create_task(self._fast_path_task(), name="resume-fast-path"))
@@ -241,6 +242,12 @@ class FailsafeService:
         self.log("landing_finished_before_stop", phase=core.machine.phase.value, after_s=round(time.monotonic() - t0, 3))
 
     # ---- tasks ----------------------------------------------------------------------------------
+    def _dds_publishers(self, now_s: float) -> list:
+        """Who else writes on our DDS command topics (nothing without the DDS transport)."""
+        if self.dds is None:
+            return []
+        return self.core.dds_publishers(self.dds.other_publishers(), now_s)
+
     async def _every(self, period_s: float, tick) -> None:
         while True:
             await asyncio.sleep(period_s)

@@ -446,6 +446,10 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
             out["daemon_done"] = False
         ab = daemon.first("aborted")
         out["daemon_aborted"] = None if ab is None else ab[1].get("reason")
+        other = daemon.first("dds_other_publisher")  # PX4's agent only reads our topics: another writer is not PX4
+        out["dds_other_publisher"] = None if other is None else other[1]
+        second = daemon.first("second_failure_out_of_scope")  # one motor failed: a 'failed too' is false
+        out["second_failure_out_of_scope"] = None if second is None else second[1]
         conf = daemon.first("control_confirmed")
         out["control_confirmed"] = None if conf is None else conf[1]
         vc = daemon.first("vehicle_config_warning") or daemon.first("vehicle_config_checked")
