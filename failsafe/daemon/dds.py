@@ -127,8 +127,10 @@ class Px4DdsTransport:
         rq = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(8))
         topics_in = {name: Topic(self.participant, self.prefix_in + name, typ) for name, typ in TOPICS_IN.items()}
         self._writers = {name: DataWriter(self.participant, topic, qos=wq) for name, topic in topics_in.items()}
-        # readers of our own command topics, to see who else publishes there (PX4 takes every publisher's samples)
-        self._watch = {name: DataReader(self.participant, topics_in[name], qos=rq) for name in WATCHED_TOPICS}
+        # readers of our own command topics, to see who else publishes there (PX4 takes every publisher's samples);
+        # they ignore this participant's writers, so our own stream is neither matched nor delivered to them
+        watch_q = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1), Policy.IgnoreLocal.Participant)
+        self._watch = {name: DataReader(self.participant, topics_in[name], qos=watch_q) for name in WATCHED_TOPICS}
         self._readers = {
             name: DataReader(self.participant, Topic(self.participant, self.prefix_out + name, typ), qos=rq)
             for name, typ in TOPICS_OUT.items()
@@ -243,8 +245,7 @@ class Px4DdsTransport:
         matched on it: a second companion, a ROS 2 node or a replay would give PX4 commands that are not ours."""
         out = {}
         for name, reader in self._watch.items():
-            ours = self._writers[name].instance_handle
-            out[self.prefix_in + name] = len(set(reader.get_matched_publications()) - {ours})
+            out[self.prefix_in + name] = len(reader.get_matched_publications())
             reader.take(N=64)  # its samples are not read, only its matches: keep its queue empty
         return out
 
