@@ -7,46 +7,68 @@ import dataclasses
 import pytest
 
 from failsafe.daemon.tlog import read_tlog
-from sitl.harness.loopback import run_loopback
+from sitl.harness.loopback import LoopbackError, check_honoured, run_loopback
 from sitl.harness.scenario import load_scenario
 
 from .conftest import SITL_DATA
 
-pytestmark = pytest.mark.slow
 
-
-def _scenario(second: int, *, air: bool, after_s: float = 0.0):
-    sc = load_scenario(SITL_DATA / "scenarios" / "hover_failure.toml")  # '+' frame, 5 m, motor 2
+def _scenario(first: int, second: int, *, air: bool, after_s: float = 0.0):
+    sc = load_scenario(SITL_DATA / "scenarios" / "hover_failure.toml")  # '+' frame, 5 m hover
     lb = dataclasses.replace(
         sc.loopback, start="air" if air else "ground", second_failed_motor=second, second_inject_after_s=after_s
     )
-    return dataclasses.replace(sc, loopback=lb)
+    return dataclasses.replace(sc, failed_motor=first, loopback=lb)
 
 
 def _gcs_texts(out) -> list[str]:
     return [m.text for _, m in read_tlog(out / "failsafe.tlog") if m.get_type() == "STATUSTEXT"]
 
 
-@pytest.mark.parametrize("air, after_s", [(True, 0.0), (False, 0.5)], ids=["together", "one_after_the_other"])
-def test_the_opposite_pair_lost_lands_as_a_birotor(tmp_path, air, after_s):
-    report, _ = run_loopback(_scenario(4, air=air, after_s=after_s), tmp_path, progress=lambda *a: None)
-    second = report["second_failure"]
-    print("opposite pair 2+4:", {k: report[k] for k in ("outcome", "touchdown_speed_m_s", "max_altitude_loss_m")}, second)
+@pytest.mark.parametrize(
+    "second, air, after_s, match",
+    [
+        (2, True, 0.0, r"second_failed_motor = 2 is failed_motor \(allowed: another motor, 1-4\)"),
+        (4, True, 0.5, r"second_inject_after_s = 0\.5 with an air start.*allowed: 0, both together"),
+        (4, False, 0.0, r"second_inject_after_s = 0\.0 s from a ground start \(allowed: >= control_period_s 0\.01 s"),
+    ],
+)
+def test_a_second_failure_the_loopback_cannot_fly_is_refused_by_name(second, air, after_s, match):
+    with pytest.raises(LoopbackError, match=match):
+        check_honoured(_scenario(2, second, air=air, after_s=after_s))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "first, second, air, after_s",
+    [(2, 4, True, 0.0), (1, 3, False, 0.5)],
+    ids=["2_and_4_together", "1_then_3_after_0.5_s"],
+)
+def test_the_opposite_pair_lost_lands_as_a_birotor(tmp_path, first, second, air, after_s):
+    report, _ = run_loopback(_scenario(first, second, air=air, after_s=after_s), tmp_path, progress=lambda *a: None)
+    said = report["second_failure"]
+    print(
+        f"opposite pair {first}+{second}:",
+        {k: report[k] for k in ("outcome", "touchdown_speed_m_s", "max_altitude_loss_m")},
+        said,
+    )
     assert report["outcome"] == "landed" and report["daemon_result"] == "done", report
     assert report["touchdown_speed_m_s"] < 0.5, report
-    assert second["event"] == "second_failure_same_axis" and second["unflyable_after_ms"] is None, second
+    assert said["event"] == "second_failure_same_axis" and said["unflyable_after_ms"] is None, said
 
 
-def test_an_adjacent_pair_lost_is_said_at_once_and_handed_back(tmp_path):
-    """Motors 2 and 3 lost together: the daemon engages on the first it hears of (its opposite off), the second is on
-    the flying pair; the GCS hears 'cannot be flown' within 100 ms, and once the tilt confirms it control goes back to
-    the autopilot (aborted), with the record in the daemon's log."""
-    report, _ = run_loopback(_scenario(3, air=True), tmp_path, progress=lambda *a: None)
-    second = report["second_failure"]
-    print("adjacent pair 2+3:", second, report["daemon_result"])
-    assert second["event"] == "second_failure_out_of_scope", second
-    assert second["reported_after_ms"] <= 100.0, second
-    assert second["unflyable_after_ms"] is not None and second["unflyable_after_ms"] >= second["reported_after_ms"], second
+@pytest.mark.slow
+@pytest.mark.parametrize("first, second", [(2, 3), (4, 1)], ids=["2_and_3", "4_and_1"])
+def test_an_adjacent_pair_lost_is_said_at_once_and_handed_back(tmp_path, first, second):
+    """Two adjacent motors lost together: the daemon engages on the first it hears of (its opposite off), the other
+    is on the flying pair; the GCS hears 'cannot be flown' within 100 ms, and once the tilt confirms it control goes
+    back to the autopilot (aborted), with the record in the daemon's log."""
+    report, _ = run_loopback(_scenario(first, second, air=True), tmp_path, progress=lambda *a: None)
+    said = report["second_failure"]
+    print(f"adjacent pair {first}+{second}:", said, report["daemon_result"])
+    assert said["event"] == "second_failure_out_of_scope", said
+    assert said["reported_after_ms"] <= 100.0, said
+    assert said["unflyable_after_ms"] is not None and said["unflyable_after_ms"] >= said["reported_after_ms"], said
     assert report["daemon_result"] == "aborted", report
     texts = _gcs_texts(tmp_path)
     assert any("failed too: cannot be flown" in t for t in texts), texts

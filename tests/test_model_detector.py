@@ -65,6 +65,31 @@ def test_no_false_alarm_in_aggressive_healthy_flight():
     assert r["full_speed_legs"] >= 5, r
     assert r["false_alarms"] == 0, r
     assert r["max_cusum_s"] < 0.5 * MODEL.cusum_threshold_s, r
+    assert r["degraded"] == [], r  # nor a weak-motor warning on the heavier, slower plant
+
+
+@pytest.mark.parametrize("imu_hz", [100.0, 250.0])
+@pytest.mark.parametrize("motor, loss", [(1, 0.15), (2, 0.2)])
+def test_a_weak_propeller_is_reported_and_not_engaged(imu_hz, motor, loss):
+    """Degraded is not failed: a propeller 15-20 % short of its thrust is flown by the autopilot as a quad; the
+    detector's residual baseline shows that motor's signature, reported within 3 s with the loss estimated to 0.02
+    (measured 0.149-0.204), and nothing is detected.  A plant heavier or lighter than the model, with more or less
+    inertia, warns of nothing."""
+    from sitl.analysis.detector_study import Harness
+
+    h = Harness(FRAMES["paper_x"], GAINS, MODEL, Flight(imu_hz=imu_hz, wind_ned_m_s=(5.0, 0.0, 0.0), gust_sd_m_s=1.5), seed=motor)
+    h.degrade(motor, 1.0 - loss)
+    for _ in range(int(round(4.0 / h.dt))):
+        h.step((0.0, 0.0, -20.0), (0.0, 0.0, 0.0))
+    assert h.detections == [], h.detections
+    (d,) = h.degraded
+    assert d.motor == motor and d.time_s <= 3.0 and abs(d.lost_thrust_fraction - loss) <= 0.02, d
+    for mass, inertia in ((1.1, 1.2), (0.9, 0.8)):
+        fl = Flight(imu_hz=imu_hz, wind_ned_m_s=(5.0, 0.0, 0.0), gust_sd_m_s=1.5, mass_scale=mass, inertia_scale=inertia)
+        h = Harness(FRAMES["paper_x"], GAINS, MODEL, fl, seed=motor)
+        for _ in range(int(round(4.0 / h.dt))):
+            h.step((0.0, 0.0, -20.0), (0.0, 0.0, 0.0))
+        assert h.degraded == [] and h.detections == [], (mass, inertia, h.degraded)
 
 
 def test_bad_input_is_counted_not_raised():
@@ -149,3 +174,18 @@ def test_near_the_ground_the_model_evidence_is_dropped_so_a_lift_off_is_not_a_lo
         assert [d.motor for d in found] == [2]
     else:
         assert found == [] and model.cusum == [0.0] * 4 and model.baseline == [0.0] * 4
+
+
+def test_the_fused_detector_hands_on_the_weak_motor_report_once_and_its_gcs_text_is_a_warning():
+    from failsafe.core import events as ev
+    from failsafe.core.model_detector import Degradation
+
+    fused = FusedDetector(
+        FailureDetector(SETTINGS.detection, FRAMES["paper_x"].motor_speed_max_rad_s), ModelDetector(MODEL, FRAMES["paper_x"])
+    )
+    fused.model.degraded.append(Degradation(3, 12.5, 0.2, 0.98))
+    (d,) = fused.take_degraded()
+    assert fused.take_degraded() == []
+    e = ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)
+    assert e.gcs_text() == (ev.SEVERITY_WARNING, "Failsafe: motor 3 weak, 20 % thrust short")
+    assert FusedDetector(FailureDetector(SETTINGS.detection, FRAMES["paper_x"].motor_speed_max_rad_s), None).take_degraded() == []

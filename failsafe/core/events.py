@@ -285,6 +285,21 @@ class NoVehicle(Event):
 
 
 @dataclass(frozen=True)
+class MotorDegraded(Event):
+    """A motor that flies short of its command (a chipped propeller, a weak motor): the autopilot still holds
+    attitude on four, so the daemon warns and does not engage (detection.model.degraded_fraction)."""
+
+    name: ClassVar[str] = "motor_degraded"
+    motor: int
+    lost_thrust_fraction: float  # of its commanded thrust, from the model detector's residual baseline
+    explained: float
+    time_s: float
+
+    def gcs_text(self):
+        return SEVERITY_WARNING, f"Failsafe: motor {self.motor} weak, {100 * self.lost_thrust_fraction:.0f} % thrust short"
+
+
+@dataclass(frozen=True)
 class OtherDdsPublisher(Event):
     """Another writer on a DDS topic the daemon commands PX4 on: PX4 takes every publisher's samples, so the
     vehicle may get motor commands or offboard heartbeats that are not ours."""

@@ -90,6 +90,16 @@ class _MotorModel:
         return mean_w2, dw, n
 
 
+@dataclass(frozen=True)
+class Degradation:
+    """A motor that flies short of its command: a warning, never a failure."""
+
+    motor: int  # 1-based
+    time_s: float
+    lost_thrust_fraction: float  # of the motor's predicted (commanded) thrust
+    explained: float  # of the residual baseline (weighted), by this motor's signature alone
+
+
 @dataclass
 class ModelDetectorState:
     """What the last IMU sample gave (for logs and tests)."""
@@ -138,6 +148,9 @@ class ModelDetector:
         self.reported: set[int] = set()
         self.state = ModelDetectorState()
         self.rejected = 0
+        self.degraded: list[Degradation] = []  # reports not yet taken (take_degraded)
+        self._degraded_reported: set[int] = set()
+        self._degraded_since: tuple[int, float] | None = None  # (motor, first time_s) of the current candidate
 
     def forget(self, motor: int) -> None:
         self.reported.discard(motor)
@@ -253,7 +266,45 @@ class ModelDetector:
         if not any(c > 0.0 for c in self.cusum):
             a = min(1.0, dt / s.baseline_time_constant_s)
             self.baseline = [b + a * (v - b) for b, v in zip(self.baseline, raw)]
+        if s.degraded_fraction > 0.0:
+            self._judge_degraded(t, judged, mean_w2)
         self.state = ModelDetectorState(t, tuple(r), tuple(lost), tuple(self.cusum), best + 1, judged)
+        return out
+
+    def _judge_degraded(self, t: float, judged: bool, mean_w2) -> None:
+        """The slow baseline holds what the model persistently misses.  A weak motor or a chipped propeller
+        leaves its own signature there (torque and thrust together); a wrong mass (thrust only) or centre of
+        gravity (torque only) explains at most about half of it on any one motor."""
+        s = self.s
+        if judged and any(c > 0.0 for c in self.cusum):
+            return  # the baseline is frozen while a CUSUM runs: nothing new to judge, nothing to forget
+        b = self.baseline
+        total = sum(w * v * v for w, v in zip(self.weight, b))
+        candidate = None
+        if judged and total > 0.0:
+            fits = []
+            for i, (sig, nrm) in enumerate(zip(self.sig, self.sig_norm)):
+                p = sum(w * d * v for w, d, v in zip(self.weight, sig, b))
+                if p > 0.0:
+                    fits.append((p * p / nrm / total, p / nrm, i))
+            if fits:
+                explained, lost_n, i = max(fits)
+                commanded_n = self.kt * mean_w2[i]
+                fraction = lost_n / commanded_n if commanded_n > 0.0 else 0.0
+                if explained >= s.degraded_explained and fraction >= s.degraded_fraction:
+                    candidate = (i, fraction, explained)
+        if candidate is None:
+            self._degraded_since = None
+            return
+        i, fraction, explained = candidate
+        if self._degraded_since is None or self._degraded_since[0] != i:
+            self._degraded_since = (i, t)
+        if t - self._degraded_since[1] >= s.degraded_hold_s and (i + 1) not in self._degraded_reported:
+            self._degraded_reported.add(i + 1)
+            self.degraded.append(Degradation(i + 1, t, round(fraction, 3), round(explained, 3)))
+
+    def take_degraded(self) -> list[Degradation]:
+        out, self.degraded = self.degraded, []
         return out
 
 
@@ -315,3 +366,7 @@ class FusedDetector:
 
     def on_statustext(self, text, time_s) -> list[Detection]:
         return self._take(self.esc.on_statustext(text, time_s))
+
+    def take_degraded(self) -> list:
+        """The model detector's degraded-motor reports since the last call (warnings, never detections)."""
+        return [] if self.model is None else self.model.take_degraded()

@@ -62,6 +62,12 @@ class ModelDetectionSettings:
     # below this height above the ground (planning.ground_down_m) a model detection is ignored: the ground's
     # reaction on the gear at lift-off and touchdown is not in the model (0: judged at any height)
     min_height_m: float = spec(ge=0.0, le=100.0, unit="m", default=0.0)
+    # degraded, not failed: a motor whose thrust, held against its command, stays this much short (fraction of its
+    # predicted thrust) for degraded_hold_s, with the residual baseline explained by that motor alone to at least
+    # degraded_explained, is reported (a warning), never engaged on (0: off)
+    degraded_fraction: float = spec(ge=0.0, le=1.0, default=0.1)
+    degraded_hold_s: float = spec(gt=0.0, le=60.0, unit="s", default=2.0)
+    degraded_explained: float = spec(gt=0.0, le=1.0, default=0.8)
 
 
 @dataclass(frozen=True)

@@ -515,6 +515,8 @@ class DaemonCore:
             return
         for det in self.detector.on_imu(time_s, gyro, specific_force, judge=self.machine.height_below_model_min_m() is None):
             self._on_detection(det, now_s)
+        for d in self.detector.take_degraded():  # a warning: the autopilot still flies it as a quad
+            self._act([ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)], now_s)
 
     def _pair_complete(self) -> bool:
         """Real time: attitude and position of the same instant are both in, so the sample is

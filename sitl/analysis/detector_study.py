@@ -26,7 +26,7 @@ from failsafe.model.airframe import Airframe
 from sitl.model.config import AutopilotConfig
 from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, UNDRIVEN, apply_health
 from sitl.model.mismatch import Mismatch
-from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
+from sitl.model.physics import H_SCALE, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
 from sitl.model.start import flying_state
 from sitl.model.wind import Wind, WindConfig
@@ -104,6 +104,7 @@ class Harness:
         self.cmd = (wq / model.motor_speed_max_rad_s,) * 4
         self.failed: tuple[int, str, float] | None = None  # motor, kind, time
         self.detections = []
+        self.degraded = []  # the detector's weak-motor warnings
         self.detector.on_outputs(0.0, self._f32(self.cmd))
 
     def _f32(self, v):
@@ -115,6 +116,10 @@ class Harness:
         health = {MOTOR_OFF: UNDRIVEN, PROPELLER_LOSS: PROPELLER_LOSS}[kind]
         apply_health(self.plant, [health if i == motor - 1 else None for i in range(4)])
         self.failed = (motor, kind, self.plant.time_s)
+
+    def degrade(self, motor: int, thrust_scale: float) -> None:
+        """A chipped propeller or a weak motor: its thrust and drag torque scaled (the autopilot flies on)."""
+        self.plant.health[motor - 1, H_SCALE] = thrust_scale
 
     def step(self, pos_sp, vel_ff, yaw_sp=0.0, fail: tuple[int, str] | None = None) -> None:
         """One IMU period: command, physics (with the failure at a random step), then the sample."""
@@ -140,6 +145,7 @@ class Harness:
         lost_imu, lost_out = (self.flight.loss_fraction > 0.0 and self.rng.random() < self.flight.loss_fraction for _ in range(2))
         if not lost_imu:
             self.detections += self.detector.on_imu(t_imu, self._f32(gyro), self._f32(sf))
+            self.degraded += self.detector.take_degraded()
         # the autopilot's next command (from the truth state: the estimator is not what is tested)
         meas = Measurement(
             t,
@@ -233,4 +239,5 @@ def healthy_flight(model, gains, settings, flight: Flight, seed: int, duration_s
         "detections": [(d.motor, round(d.time_s, 3)) for d in h.detections],
         "max_lost_thrust_fraction": max_lost,
         "max_cusum_s": max_cusum,
+        "degraded": [(d.motor, round(d.time_s, 3), d.lost_thrust_fraction) for d in h.degraded],
     }

@@ -267,6 +267,8 @@ def fly_failure(
             for _, e in list(daemon.events)
             if e.get("event") in ("second_failure_out_of_scope", "second_failure_same_axis")
         ]
+        out["motor_degraded"] = [{"motor": e.get("motor"), "lost": e.get("lost_thrust_fraction")}
+                                 for _, e in list(daemon.events) if e.get("event") == "motor_degraded"]  # fmt: skip
         conf = daemon.first("control_confirmed")
         out["engage_confirmed_ms"] = None if conf is None else conf[1].get("engage_time_ms")
         time.sleep(1.0)  # at rest: the daemon is done, the motors are stopped

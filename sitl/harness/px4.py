@@ -450,6 +450,8 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         out["dds_other_publisher"] = None if other is None else other[1]
         second = daemon.first("second_failure_out_of_scope")  # one motor failed: a 'failed too' is false
         out["second_failure_out_of_scope"] = None if second is None else second[1]
+        weak = daemon.first("motor_degraded")  # the file's airframe against our physics: a weak-motor warning is false
+        out["motor_degraded"] = None if weak is None else weak[1]
         conf = daemon.first("control_confirmed")
         out["control_confirmed"] = None if conf is None else conf[1]
         vc = daemon.first("vehicle_config_warning") or daemon.first("vehicle_config_checked")
