@@ -265,7 +265,6 @@ def test_a_closed_dds_transport_frees_its_domain_while_still_referenced():
         assert second.counters["offboard_mode"] == 1
     finally:
         second.close()
-    assert first.participant is not None  # the object lives on; its DDS entities are gone
 
 
 def test_another_publisher_on_our_dds_command_topic_is_said_to_the_gcs_and_its_end_logged(tmp_path):

@@ -318,10 +318,7 @@ class DaemonCore:
         for topic, n in others.items():
             key = f"dds_other_publisher:{topic}"
             if n > 0:
-                last = self.blind_warned.get(key)
-                if last is None or now_s - last >= BLIND_REPEAT_S:
-                    self.blind_warned[key] = now_s
-                    self._act([ev.OtherDdsPublisher(topic, n)], now_s)
+                self._warn_blind(ev.OtherDdsPublisher(topic, n), now_s, key)
             elif self.blind_warned.pop(key, None) is not None:
                 self._log("dds_other_publisher_cleared", topic=topic)
         return self._end()
@@ -710,10 +707,12 @@ class DaemonCore:
         if self.peer is not None:
             self._request_streams()
 
-    def _warn_blind(self, event: ev.Event, now_s: float) -> None:
-        last = self.blind_warned.get(event.name)
+    def _warn_blind(self, event: ev.Event, now_s: float, key: str | None = None) -> None:
+        """``event`` now, and again every BLIND_REPEAT_S while it lasts (``key``: what lasts; its name)."""
+        key = event.name if key is None else key
+        last = self.blind_warned.get(key)
         if last is None or now_s - last >= BLIND_REPEAT_S:
-            self.blind_warned[event.name] = now_s
+            self.blind_warned[key] = now_s
             self._act([event], now_s)
 
     def _check_reboot(self) -> None:
