@@ -29,12 +29,13 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/lint-imports
 
-# two workers on two cores; a test marked exclusive (real time) runs alone (tests/conftest.py)
+# a test marked exclusive (real time) runs alone (tests/conftest.py); the whole suite on three workers: its
+# firmware boots and process starts leave a third of two cores' time idle on two (measured: 591 s against 711 s)
 check: lint
 	$(BIN)/python -m pytest -m "not slow" -q -n 2
 
 test: lint
-	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=25
+	$(BIN)/python -m pytest -n 3 --dist loadfile --durations=25
 
 bench: $(STAMP)
 	$(BIN)/pip install --quiet -e '.[bench]'

@@ -62,7 +62,7 @@ def mavsdk_system(px4):
     yield system
 
 
-# ---- two workers (make test runs pytest -n 2): real-time tests run alone ------------------------------------------
+# ---- workers (make check runs pytest -n 2, make test -n 3): real-time tests run alone --------------------------
 def pytest_configure(config):
     config.addinivalue_line(
         "markers",
@@ -89,7 +89,7 @@ def _exclusive_or_shared(request, tmp_path_factory):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-# the longest modules first (booted firmware, real-time flights): two workers then end together instead of one
+# the longest modules first (booted firmware, real-time flights): the workers then end together instead of one
 # waiting for the other's last long file; within a module the order is kept
 LONGEST_FIRST = ("test_px4_dds_daemon", "test_ardupilot_failsafe", "test_px4_sitl", "test_ardupilot_sitl", "test_wheel",
                  "test_loopback", "test_relay", "test_montecarlo", "test_readme_commands", "test_bound", "test_daemon_input",

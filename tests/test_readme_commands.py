@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -322,18 +323,24 @@ def test_the_install_leaves_the_mavlink_dialect_compiled():
 @pytest.mark.slow
 def test_bench_resilience_flies_one_lossy_landing_as_a_fresh_process(tmp_path):
     """docs/results.md, "Lossy links": `bench/resilience.py` runs the issue-11 cases; one 20 % loss run here, in
-    real time with the real processes and the relay (about 30 s), and an unknown case refused."""
+    real time with the real processes and the relay (about 30 s), and an unknown case refused.  The run is the
+    real-time lossy landing of the suite: the handshake asks again until confirmed and the landing goes on."""
     assert "bench/resilience.py" in DOCS
     bench = str(ROOT / "bench" / "resilience.py")
     bad = subprocess.run([sys.executable, bench, "jitter"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "invalid choice: 'jitter'" in bad.stderr, bad.stderr
     rec = tmp_path / "runs.jsonl"
-    r = subprocess.run([sys.executable, bench, "loss", "--loss", "0.2", "--runs", "1", "--json", str(rec)],
+    r = subprocess.run([sys.executable, bench, "loss", "--loss", "0.2", "--runs", "1", "--seed0", "2", "--json", str(rec)],
                        cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     assert "20% loss both ways: landed 1 of 1" in r.stdout, r.stdout
     row = json.loads(rec.read_text().splitlines()[0])
     assert row["outcome"] == "landed" and row["override_in_effect_ms"] <= 60.0, row
+    assert row["engage_time_ms"] < 100, row
+    relay = row["relay"]
+    assert 0.15 < relay["forward_dropped"] / relay["forward_received"] < 0.25, relay
+    names = [json.loads(line)["event"] for line in (Path(row["out"]) / "failsafe.jsonl").read_text().splitlines()]
+    assert "second_failure_out_of_scope" not in names  # the model detector judges only the quad it models
 
 
 def _daemon_starts_and_stops(argv, cwd, timeout=60):

@@ -236,29 +236,6 @@ def test_hover_failure_lands_through_duplicating_delaying_relay_lockstep(tmp_pat
 
 @pytest.mark.exclusive  # real time: its timing must not share the cores with another test
 @pytest.mark.slow
-def test_hover_failure_lands_through_20_percent_loss_real_time(tmp_path):
-    """Real time, 20 % loss both ways: the handshake asks again until confirmed, the landing goes on."""
-    import dataclasses
-
-    from sitl.harness.loopback import EventTail, run_loopback
-    from sitl.harness.scenario import LinkSpec, load_scenario
-
-    imp = Impairment(loss=0.2)
-    sc = load_scenario(HOVER)
-    sc = dataclasses.replace(sc, loopback=dataclasses.replace(sc.loopback, link=LinkSpec(to_daemon=imp, to_vehicle=imp, seed=2)))
-    report, _ = run_loopback(sc, tmp_path, lockstep=False, progress=lambda *a: None)
-    assert report["outcome"] == "landed", report
-    tail = EventTail(tmp_path / "failsafe.jsonl")
-    tail.poll()
-    conf = tail.first("control_confirmed")
-    assert conf and conf["engage_time_ms"] < 100, conf
-    assert tail.first("second_failure_out_of_scope") is None  # the model detector judges only the quad it models
-    relay = report["link"]["relay"]
-    assert 0.15 < relay["forward_dropped"] / relay["forward_received"] < 0.25
-
-
-@pytest.mark.exclusive  # real time: its timing must not share the cores with another test
-@pytest.mark.slow
 def test_the_daemon_measures_a_slow_link_and_redesigns_its_loop_before_the_failure(tmp_path):
     """Issue 8: the loop delay is measured online (TIMESYNC round trips through the relay's
     10 +- 2 ms each way) and the controllers are designed again for it while monitoring;
