@@ -467,33 +467,117 @@ def tilted(t, tilt_deg):
     )
 
 
+def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_s=0.0, seconds=1.0):
+    """The machine flying our physics (sitl/model/physics.py, paper_x) from a 5 m hover: motor ``first`` loses its
+    propeller and is reported at once; ``second`` (if any) loses its propeller ``second_at_s`` later and is reported
+    by its ESC ``report_after_s`` after that (None: never reported).  Each command acts when the machine says it will
+    (effect_time_s); the IMU (gyro, mean specific force) closes each 10 ms sample.  Returns the machine and the
+    actions after the engagement, each with the vehicle time it came at."""
+    from collections import deque
+
+    from sitl.model.failures import PROPELLER_LOSS, apply_health
+    from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
+    from sitl.model.sensors import MeanAcceleration, specific_force_frd
+    from sitl.model.start import flying_state
+
+    wq, wmax = AIRFRAME.hover_motor_speed_quad_rad_s, AIRFRAME.motor_speed_max_rad_s
+    plant = Plant(AIRFRAME, flying_state((0.0, 0.0, -5.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), [wq] * 4))
+    t0, dt, sub = 10.0, 0.01, 10
+
+    def now_sample(t):
+        x = plant.x.tolist()
+        st = VehicleState(tuple(x[X_POS : X_POS + 3]), tuple(x[X_VEL : X_VEL + 3]), tuple(x[X_QUAT : X_QUAT + 4]),
+                          tuple(x[X_OMEGA : X_OMEGA + 3]))  # fmt: skip
+        return Sample(t, int(round(t * 1e6)), st)
+
+    def lose(motor):
+        kinds = [PROPELLER_LOSS if i + 1 in (first, motor) and i + 1 in lost else None for i in range(4)]
+        apply_health(plant, kinds)
+
+    m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
+    m.on_status(True, False, 3, 2, 0.0)
+    m.on_outputs(t0 - 0.5, [wq / wmax] * 4)  # the quad's own outputs: what the rotors have at the engagement
+    m.on_sample(now_sample(t0), 0.0)
+    lost = {first}
+    lose(first)
+    acts = m.on_detection(detection(first, t0), 0.0) + m.on_status(True, True, 6, None, 0.0)
+    log, pending, applied = [], deque(), [wq] * 4
+    accel = MeanAcceleration(plant.x[X_VEL : X_VEL + 3])
+    reported = False
+    for k in range(int(round(seconds / dt))):
+        t = t0 + k * dt
+        for a in acts:
+            log.append((round(t - t0, 3), a))
+            if isinstance(a, Override):
+                pending.append((m.effect_time_s(m.last_sample), [c * wmax for c in a.controls]))
+        if m.phase not in (Phase.ENGAGING, Phase.LANDING):
+            break
+        accel.start(plant.x[X_VEL : X_VEL + 3])
+        for j in range(sub):
+            while pending and pending[0][0] <= t + j * 0.001 + 1e-9:
+                applied = pending.popleft()[1]
+            plant.advance(applied, 1)
+        t1 = t + dt
+        if second is not None and second not in lost and t1 - t0 >= second_at_s:
+            lost.add(second)
+            lose(second)
+        x = plant.x
+        sf = specific_force_frd(x[X_QUAT : X_QUAT + 4], accel.end(x[X_VEL : X_VEL + 3], dt), AIRFRAME.gravity_m_s2)
+        acts = m.on_imu(t1, tuple(x[X_OMEGA : X_OMEGA + 3]), sf)
+        if second is not None and report_after_s is not None and not reported and t1 - t0 >= second_at_s + report_after_s:
+            reported = True
+            acts += m.on_detection(detection(second, t=t1), t1 - t0)
+        acts += m.on_sample(now_sample(t1), t1 - t0)
+    return m, log
+
+
+def test_the_birotor_in_physics_lands_on_without_a_second_failure():
+    """Our physics and the machine: the capture and the descent raise no second failure (the pair monitor, the model
+    held against our own commands, stays quiet over the flying pair)."""
+    m, log = fly_birotor_in_physics(2, seconds=2.0)
+    assert m.phase is Phase.LANDING, [a for _, a in log if not isinstance(a, Override)]
+    assert not [a for _, a in log if isinstance(a, ev.SecondFailureOutOfScope | ev.Unflyable | ev.Aborted)]
+    assert max(m.pair_monitor.state.cusum_s) < SETTINGS.detection.model.second_failure_threshold_s
+
+
 @pytest.mark.parametrize("first, second", [(a, b) for a in range(1, 5) for b in range(1, 5) if a != b])
 def test_a_second_failure_over_every_pair(first, second):
-    """The opposite motor failing too changes nothing (it is off already): the vehicle lands as a birotor.  A motor of
-    the flying pair (one rotor left, or two adjacent lost): the GCS hears at once; a false report alone never ends a
-    landing, so the descent goes on while the tilt stays below engage.unflyable_tilt_deg, and beyond it control goes
-    back to the autopilot."""
-    m = flying_machine()
-    m.on_detection(detection(first), 0.0)
-    m.on_status(True, True, 6, None, 0.1)
+    """In our physics, a second propeller lost 0.5 s into the landing and reported by its ESC 20 ms later.  The
+    opposite motor changes nothing (it is off already): the vehicle lands as a birotor.  A motor of the flying pair
+    (one rotor left, or two adjacent lost): the GCS hears at the ESC's report, and the pair monitor's own report of
+    the same motor confirms it within 100 ms of the loss: control goes back to the autopilot."""
     opposite = AIRFRAME.birotor(first).off_motors[1]
-    acts = m.on_detection(detection(second, t=10.01), 0.2)
+    m, log = fly_birotor_in_physics(first, second, report_after_s=0.02, seconds=1.2 if second == opposite else 0.8)
+    said = [(t, a) for t, a in log if isinstance(a, ev.SecondFailureSameAxis | ev.SecondFailureOutOfScope)]
     if second == opposite:
-        assert kinds(acts) == ["SecondFailureSameAxis"] and acts[0].gcs_text() is None
-        for k, tilt in enumerate((30.0, 100.0, 170.0)):  # the transient's tilt is the controller's, not a verdict
-            assert isinstance(m.on_sample(tilted(10.02 + 0.01 * k, tilt), 0.3)[-1], Override)
+        assert [type(a).__name__ for _, a in said] == ["SecondFailureSameAxis"] and said[0][1].gcs_text() is None
         assert m.phase is Phase.LANDING
         return
+    assert said[0][1].gcs_text()[0] == ev.SEVERITY_EMERGENCY and said[0][1].motor == second, said
+    (unflyable,) = [(t, a) for t, a in log if isinstance(a, ev.Unflyable)]
+    print(f"{first}+{second}: said {said[0][0] - 0.5:.2f} s, handed back {unflyable[0] - 0.5:.2f} s after the loss,",
+          unflyable[1])  # fmt: skip
+    assert unflyable[0] - 0.5 <= 0.1 and unflyable[1].motors == [first, second]
+    assert unflyable[1].confirmed_by == "model and esc_failure_flags", unflyable
+    assert m.phase is Phase.ABORTED
+    aborted = next(a for _, a in log if isinstance(a, ev.Aborted))
+    assert aborted.gcs_text()[0] == ev.SEVERITY_CRITICAL and "cannot be flown" in aborted.reason
+    assert m.on_detection(detection(opposite, t=11.0), 1.0) == []  # handed back: nothing more is acted on
+
+
+@pytest.mark.parametrize("second", [AIRFRAME.birotor(2).plus_motor, AIRFRAME.birotor(2).minus_motor])
+def test_a_false_report_and_a_hard_capture_s_tilt_never_end_a_landing(second):
+    """An ESC reports a motor of the flying pair that runs, and the capture tilts the thrust axis beyond
+    engage.unflyable_tilt_deg (hard captures that land pass 150 deg): the GCS hears, the landing goes on, since the
+    pair monitor, which must be one of the two sources, reported nothing."""
+    m = flying_machine()
+    m.on_detection(detection(2), 0.0)
+    m.on_status(True, True, 6, None, 0.1)
+    acts = m.on_detection(detection(second, t=10.01), 0.2)
     assert kinds(acts) == ["SecondFailureOutOfScope"] and acts[0].gcs_text()[0] == ev.SEVERITY_EMERGENCY
-    limit = SETTINGS.engage.unflyable_tilt_deg
-    for k, tilt in enumerate((20.0, 60.0, limit - 0.5)):
+    for k, tilt in enumerate((20.0, 100.0, 150.0, 179.0)):
         assert isinstance(m.on_sample(tilted(10.02 + 0.01 * k, tilt), 0.3 + 0.01 * k)[-1], Override)
     assert m.phase is Phase.LANDING
-    acts = m.on_sample(tilted(10.05, limit + 0.5), 0.35)
-    assert kinds(acts) == ["Unflyable", "Aborted", "Release"] and m.phase is Phase.ABORTED
-    assert acts[0].motors == [first, second] and acts[0].after_s == pytest.approx(0.04)
-    assert acts[1].gcs_text()[0] == ev.SEVERITY_CRITICAL and "cannot be flown" in acts[1].reason
-    assert m.on_detection(detection(opposite, t=10.06), 0.4) == []  # handed back: nothing more is acted on
 
 
 def test_leaving_offboard_hands_back():
@@ -685,3 +769,16 @@ def test_an_engagement_acked_before_any_sample_still_plans_from_the_next_samples
     m.on_sample(sample(10.0), 0.01)
     acts = m.on_sample(sample(10.01), 0.02)
     assert m.landing is not None and any(isinstance(a, ev.Planned) for a in acts)
+
+
+def test_without_esc_telemetry_the_pair_monitor_and_the_tilt_confirm_a_second_failure():
+    """No ESC reports the second propeller lost: the pair monitor's report alone tells the GCS, and the thrust axis
+    passing engage.unflyable_tilt_deg confirms it (the two sources)."""
+    second = AIRFRAME.birotor(2).plus_motor
+    m, log = fly_birotor_in_physics(2, second, report_after_s=None, seconds=1.5)
+    (said,) = [(t, a) for t, a in log if isinstance(a, ev.SecondFailureOutOfScope)]
+    assert said[1].source == "model" and said[1].motor == second and said[0] - 0.5 <= 0.05, said
+    (unflyable,) = [(t, a) for t, a in log if isinstance(a, ev.Unflyable)]
+    assert unflyable[1].confirmed_by == f"model and tilt > {SETTINGS.engage.unflyable_tilt_deg:g} deg", unflyable
+    assert unflyable[1].tilt_deg > SETTINGS.engage.unflyable_tilt_deg and unflyable[0] - 0.5 <= 0.3, unflyable
+    assert m.phase is Phase.ABORTED

@@ -222,7 +222,8 @@ class Unflyable(Event):
     name: ClassVar[str] = "unflyable"
     motors: list  # every failed motor, the first one first
     tilt_deg: float
-    after_s: float  # from the second failure's report (vehicle clock)
+    after_s: float  # from the second failure's first report (vehicle clock)
+    confirmed_by: str  # the two sources that agreed (the model, and a report of the same motor or the tilt)
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,12 @@
 * DONE: control released; a new flight (armed again) returns to MONITORING.
 
 Edges: a second failure on the running pair is outside the method: the GCS hears at
-once that it cannot be flown, and the descent goes on until the thrust axis tilts beyond
-``engage.unflyable_tilt_deg``; that confirms it, and control goes back to the autopilot
-(a false report alone never ends a landing).  A failure of the opposite motor changes nothing.  Stale telemetry gives a safe descent thrust
+once that it cannot be flown, and the descent goes on until a second source confirms it; then
+control goes back to the autopilot (one report alone never ends a landing).  The pair monitor (the
+model detector held against our own commands, ``detection.model.second_failure_*``) is one source
+and must be one of the two: with an ESC, rpm or autopilot report of the same motor, or with the
+thrust axis tilted beyond ``engage.unflyable_tilt_deg`` (a hard capture passes that tilt on a
+vehicle it lands, so a report and the tilt alone confirm nothing).  A failure of the opposite motor changes nothing.  Stale telemetry gives a safe descent thrust
 computed from the airframe, never a frozen last command.
 
 Every entry point takes the wall time ``now_s`` (monotonic, for timeouts only) and
@@ -43,6 +46,7 @@ from failsafe.core import events as ev
 from failsafe.core.detection import Detection
 from failsafe.core.landing import LandingPlan, plan_landing
 from failsafe.core.linkdelay import ArrivalLag
+from failsafe.core.model_detector import ModelDetector
 from failsafe.core.prediction import StatePredictor
 from failsafe.core.settings import FailsafeSettings
 from failsafe.core.telemetry import Sample
@@ -56,6 +60,9 @@ MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
 MAV_CMD_DO_SET_MODE = 176
 MAV_RESULT_ACCEPTED = 0
+# after a telemetry gap (flown on the safe descent, which the pair monitor does not know) its rotor model starts at
+# our next command: it judges again after this many motor time constants, when the rotors are there
+PAIR_SETTLE_TIME_CONSTANTS = 5.0
 
 
 class Phase(Enum):
@@ -177,6 +184,10 @@ class FailsafeMachine:
     def _reset_flight(self) -> None:
         self.detection: Detection | None = None
         self.second_failure: Detection | None = None  # the first one reported on the flying pair
+        self.second_reports: dict[int, Detection] = {}  # motor -> the first ESC/rpm/autopilot report of it (flying pair)
+        self.pair_monitor: ModelDetector | None = None  # from the engagement: the model against our own commands
+        self.pair_model: dict[int, Detection] = {}  # motor -> the pair monitor's report of it
+        self.pair_judge_from_s = -math.inf  # vehicle clock: its reports count from here (after a telemetry gap)
         self.controller = None
         self.birotor = None
         self.landing: LandingPlan | None = None
@@ -222,6 +233,65 @@ class FailsafeMachine:
             return None
         height = self.s.planning.ground_down_m - self.last_sample.state.pos_ned_m[2]
         return height if height < low else None
+
+    def _start_pair_monitor(self, sample: Sample | None) -> ModelDetector | None:
+        """The model detector for the birotor: the quad's model held against the commands we stream (stamped
+        with when they act), its CUSUM tolerating ``second_failure_drift`` (the flying pair carries twice a quad
+        motor's hover thrust); its rotors start where the vehicle's own outputs left them."""
+        s = self.s.detection.model
+        if s.second_failure_threshold_s <= 0.0:
+            return None
+        pm = ModelDetector(dataclasses.replace(s, command_delay_s=0.0, cusum_drift=s.second_failure_drift,
+                                               cusum_threshold_s=s.second_failure_threshold_s, degraded_fraction=0.0),
+                           self.airframe)  # fmt: skip
+        if sample is not None and self.predictor is not None:
+            w = self.predictor.rotor_speeds_at(sample.time_s)
+            if w is not None:
+                pm.on_outputs(sample.time_s, [v / self.airframe.motor_speed_max_rad_s for v in w])
+        return pm
+
+    def on_imu(self, time_s: float, gyro_frd_rad_s, specific_force_frd_m_s2) -> list:
+        """HIGHRES_IMU while the daemon flies the birotor: the pair monitor judges the flying pair (not near the
+        ground, whose reaction is not in its model, nor on the touchdown's ramp).  Its report is a second
+        failure's report like any other, and the one a confirmation needs (``_judge_unflyable``)."""
+        pm = self.pair_monitor
+        if pm is None or self.phase not in (Phase.ENGAGING, Phase.LANDING):
+            return []
+        if self.height_below_model_min_m() is not None:
+            pm.clear_evidence()
+            return []
+        acts: list = []
+        for det in pm.on_imu(time_s, gyro_frd_rad_s, specific_force_frd_m_s2):
+            if det.motor in self.birotor.off_motors or det.motor in self.pair_model:
+                continue  # the pair we turned off: judged for nothing
+            if time_s < self.pair_judge_from_s:
+                pm.forget(det.motor)  # its rotors' speeds are being learned again after a gap
+                continue
+            self.pair_model[det.motor] = det
+            acts += self.on_detection(det, math.nan)
+            if self.phase not in ACTIVE_PHASES:
+                break
+        return acts
+
+    def _judge_unflyable(self, time_s: float) -> list:
+        """Control goes back to the autopilot once two sources agree that a motor of the flying pair is lost:
+        the pair monitor and an ESC/rpm/autopilot report of the same motor, or the pair monitor and a thrust
+        axis tilted beyond engage.unflyable_tilt_deg."""
+        if not self.pair_model or self.phase not in ACTIVE_PHASES or self.second_failure is None:
+            return []
+        tilt = tilt_deg(self.last_sample.state.quat_wxyz) if self.last_sample is not None else 0.0
+        agree = [m for m in self.pair_model if m in self.second_reports]
+        if agree:
+            second, by = agree[0], f"model and {self.second_reports[agree[0]].source}"
+        elif tilt > self.s.engage.unflyable_tilt_deg:
+            second, by = next(iter(self.pair_model)), f"model and tilt > {self.s.engage.unflyable_tilt_deg:g} deg"
+        else:
+            return []
+        first = self.detection.motor
+        after_s = time_s - self.second_failure.time_s
+        why = (f"motors {first} and {second} lost ({by}), tilt {tilt:.0f} deg {after_s:.2f} s after the second's "
+               "first report: cannot be flown, control back to the autopilot")  # fmt: skip
+        return [ev.Unflyable([first, second], round(tilt, 1), round(after_s, 3), by)] + self._abort(why)
 
     def _flying(self) -> bool:
         if self.status.landed_state == MAV_LANDED_STATE_IN_AIR:
@@ -328,9 +398,15 @@ class FailsafeMachine:
                 return [ev.SecondFailureSameAxis(det.motor, "already off; no change", det.time_s)]
             if self.second_failure is None:
                 self.second_failure = det
-            note = (f"a motor of the flying pair failed: outside the birotor method; the descent goes on until the tilt "
-                    f"exceeds engage.unflyable_tilt_deg {self.s.engage.unflyable_tilt_deg:g} deg, then control goes back to the autopilot")  # fmt: skip
-            return [ev.SecondFailureOutOfScope(det.motor, det.source, note, det.time_s)]
+            if det.source != "model":
+                if det.motor in self.second_reports:
+                    return []
+                self.second_reports[det.motor] = det
+            note = ("a motor of the flying pair failed: outside the birotor method; the descent goes on until a second "
+                    "source confirms it (the model, with this report or a thrust axis tilted beyond engage.unflyable_tilt_deg "
+                    f"{self.s.engage.unflyable_tilt_deg:g} deg), then control goes back to the autopilot")  # fmt: skip
+            acts = [ev.SecondFailureOutOfScope(det.motor, det.source, note, det.time_s)]
+            return acts + self._judge_unflyable(det.time_s)
         return []
 
     def _engage(self, det: Detection, now_s: float) -> list:
@@ -341,6 +417,7 @@ class FailsafeMachine:
         if self.predictor is not None:
             # the vehicle's own outputs so far stay in its history (what the rotors had before ours act)
             self.predictor.set_failed([det.motor])
+        self.pair_monitor = self._start_pair_monitor(self.last_sample)
         self.own_commands = False
         self._go(Phase.ENGAGING)
         acts: list = [ev.Detected(det.motor, det.kind, det.source, det.time_s, dict(det.evidence))]
@@ -383,6 +460,12 @@ class FailsafeMachine:
                 self.controller.reset()
             if self.predictor is not None:
                 self.predictor.reset()  # the safe descent's commands are not in its history
+            if self.pair_monitor is not None:
+                # nor in the pair monitor's: its rotors start at our next command and are judged once they are there
+                self.pair_monitor.reset()
+                self.pair_judge_from_s = sample.time_s + PAIR_SETTLE_TIME_CONSTANTS * max(
+                    self.airframe.motor_time_constant_up_s, self.airframe.motor_time_constant_down_s, self.dt_s
+                )
             acts.append(ev.TelemetryResumed(sample.time_s, self.controller is not None))
         acts += acts_blind
         if self.phase in (Phase.ENGAGING, Phase.LANDING) and self.engage_time_s is None:
@@ -390,14 +473,9 @@ class FailsafeMachine:
             # before its first sample: it then plans from the next one all the same)
             self.engage_time_s = sample.time_s
             self.engage_pos_ned_m = sample.state.pos_ned_m
-        if self.second_failure is not None and self.phase in ACTIVE_PHASES:
-            tilt = tilt_deg(sample.state.quat_wxyz)
-            if tilt > self.s.engage.unflyable_tilt_deg:
-                first, second = self.detection.motor, self.second_failure.motor
-                after_s = sample.time_s - self.second_failure.time_s
-                why = (f"motors {first} and {second} lost, tilt {tilt:.0f} deg {after_s:.2f} s after the second: "
-                       "cannot be flown, control back to the autopilot")  # fmt: skip
-                return acts + [ev.Unflyable([first, second], round(tilt, 1), round(after_s, 3))] + self._abort(why)
+        unflyable = self._judge_unflyable(sample.time_s)
+        if unflyable:
+            return acts + unflyable
         if self.phase is Phase.ENGAGING:
             handshake = self.tick(now_s)  # a retry goes behind this sample's override
             if self.phase is not Phase.ENGAGING:
@@ -542,6 +620,7 @@ class FailsafeMachine:
         sp = self._setpoint(sample)
         if self.predictor is None:
             out = self.controller.update(sample.time_s, sample.state, sp)
+            t_eff = self._effect_times(sample)[0]
         else:
             t_eff, raw = self._effect_times(sample)
             self._raw_effect[t_eff] = raw
@@ -562,6 +641,9 @@ class FailsafeMachine:
             out = self.controller.update(t_eff, state, self._setpoint(ahead))
             self.predictor.record(t_eff, out.motor_speed_cmd_rad_s)
             self.own_commands = True
+        if self.pair_monitor is not None:
+            wmax = self.airframe.motor_speed_max_rad_s
+            self.pair_monitor.on_outputs(t_eff, [min(max(w / wmax, 0.0), 1.0) for w in out.motor_speed_cmd_rad_s])
         st = sample.state
         self.internals = Internals(
             sample.time_s,

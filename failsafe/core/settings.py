@@ -68,6 +68,11 @@ class ModelDetectionSettings:
     degraded_fraction: float = spec(ge=0.0, le=1.0, default=0.1)
     degraded_hold_s: float = spec(gt=0.0, le=60.0, unit="s", default=2.0)
     degraded_explained: float = spec(gt=0.0, le=1.0, default=0.8)
+    # once engaged, the pair monitor: the same model held against the daemon's own birotor commands; a motor of the
+    # flying pair short of this fraction of a quad motor's hover thrust accumulates, to second_failure_threshold_s
+    # (0: no pair monitor; then a second failure is reported by the ESC evidence alone and never confirmed)
+    second_failure_drift: float = spec(gt=0.0, le=4.0, default=1.0)
+    second_failure_threshold_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.01)
 
 
 @dataclass(frozen=True)
@@ -162,8 +167,9 @@ class EngageSettings:
     # after a COMMAND_ACK confirmed the mode, a HEARTBEAT still showing the old one this soon is PX4's older state,
     # not the pilot leaving: asked again, not handed back (until a HEARTBEAT has shown the companion's mode)
     ack_heartbeat_grace_s: float = spec(default=1.5, ge=0.0, le=10.0, unit="s")
-    # after a second failure on the flying pair is reported, a thrust axis tilted beyond this confirms that the
-    # vehicle cannot be flown: control goes back to the autopilot (a false report alone never ends a landing)
+    # after the pair monitor reported a second failure on the flying pair, a thrust axis tilted beyond this confirms
+    # that the vehicle cannot be flown (as does a report of the same motor by another source): control goes back to
+    # the autopilot.  The tilt alone confirms nothing: a hard capture passes it on a vehicle it lands
     unflyable_tilt_deg: float = spec(default=90.0, ge=45.0, le=180.0, unit="deg")
 
 

@@ -504,11 +504,13 @@ class DaemonCore:
 
     def _model_imu(self, time_s: float, gyro, specific_force, now_s: float) -> None:
         """The model detector's IMU sample, judged while monitoring only: its model is the quad on four motors
-        under its own autopilot, and held against a birotor it reads the flying pair as failed (an EMERGENCY
-        text to the GCS in every landing); once engaged, a second failure is the ESC evidence's to report.
+        under its own autopilot's outputs, and held against a birotor it reads the flying pair as failed (an
+        EMERGENCY text to the GCS in every landing); once engaged, the machine's pair monitor judges the IMU
+        against our own commands instead.
         Judged before the sample closes, so a failure this IMU shows is answered by this sample's override
         (in lockstep the vehicle may otherwise tick on first: 30 ms, not 20)."""
         if self.machine.phase is not Phase.MONITORING:
+            self._act(self.machine.on_imu(time_s, gyro, specific_force), now_s)  # the pair monitor (machine.py)
             return
         for det in self.detector.on_imu(time_s, gyro, specific_force, judge=self.machine.height_below_model_min_m() is None):
             self._on_detection(det, now_s)
