@@ -2,7 +2,8 @@
 
 One ArduCopter instance is booted for the whole module (its EKF takes ~41 s of sim time to use
 GPS).  It runs at SIM_SPEEDUP 4 (about 3x real time on 2 cores) for the boot and the healthy
-flight, and at 1 for the script's rate and latency, which are wall-clock figures.
+flight, and at 1 otherwise: for the script's rate and latency, which are wall-clock figures, and while
+it waits between tests (idle at 4 it takes 0.76 of a core).
 
 Needs the binary: ``$ARDUPILOT_SITL`` or ``<repo>/../shared/ardupilot/bin/arducopter``.
 """
@@ -90,6 +91,8 @@ def vehicle():
         gcs = Gcs(sitl.gcs_port)
         RESULTS["boot_to_ready_wall_s"] = wait_ready_to_fly(gcs)
         RESULTS["boot_to_ready_sim_s"] = sitl.truth()["sim_time_s"]
+        # idle at 4 it takes 0.76 of a core, at 1 0.22 (measured): from the other workers' tests while this one waits
+        gcs.set_param("SIM_SPEEDUP", 1)
         yield sitl, gcs
     except Exception:
         print(sitl.logs())
@@ -106,6 +109,7 @@ def test_healthy_flight_takeoff_loiter_and_guided_move(vehicle):
     sitl, gcs = vehicle
     # birotor_quad.parm (inline comments and all) is what ArduCopter runs with
     assert gcs.get_param("FRAME_TYPE") == 1 and gcs.get_param("MOT_THST_EXPO") == 1.0
+    gcs.set_param("SIM_SPEEDUP", SPEEDUP)
     r = fly_healthy(sitl, gcs, alt_m=5.0, hold_s=10.0, move_m=10.0)
     RESULTS.update({k: r[k] for k in ("loiter_max_height_error_m", "loiter_max_horizontal_drift_m", "move_arrival_s")})
     RESULTS["move_max_error_after_arrival_m"] = r["move_max_error_after_arrival_m"]

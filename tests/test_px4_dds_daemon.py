@@ -27,6 +27,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.exclusive]  # the simulator and the 
 @pytest.fixture(scope="module")
 def px4():
     with Px4Sitl(PX4_DIR, agent=True) as p:
+        p.sim_request({"cmd": "pace", "realtime": True})  # idle in lockstep it takes 1.3 cores (tests/test_px4_sitl.py)
         yield p
 
 

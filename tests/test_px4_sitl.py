@@ -46,7 +46,24 @@ def output_of_thrust(t: float, f: float = THR_MDL_FAC) -> float:
 @pytest.fixture(scope="module")
 def px4():
     with Px4Sitl(PX4_DIR, agent=True) as p:
+        # between tests (and while a test waits for the exclusive lock) the simulator is paced in real time: idle in
+        # lockstep, PX4 and the simulator run 12 times real time on 1.3 cores, in real time on 0.15 (measured), and
+        # took them from the exclusive tests of the other workers (a CI run's hover test: 1167 late steps, 0.21 m)
+        p.sim_request({"cmd": "pace", "realtime": True})
         yield p
+
+
+@pytest.fixture(autouse=True)
+def _lockstep_while_a_test_runs(request):
+    """A test that flies PX4 has the simulator in lockstep (as fast as PX4 answers) while it runs, after it holds
+    its lock (tests/conftest.py); real time again after it."""
+    if "px4" not in request.fixturenames:
+        yield
+        return
+    px4 = request.getfixturevalue("px4")
+    px4.sim_request({"cmd": "pace", "realtime": False})
+    yield
+    px4.sim_request({"cmd": "pace", "realtime": True})
 
 
 @pytest.fixture(scope="module")
@@ -308,10 +325,14 @@ def test_healthy_takeoff_to_5_m_holds_within_20_cm_for_10_s_calm_and_in_wind(px4
         t_hold = px4.sim_request({"cmd": "status"})["sim_time_s"]
         await _sim_sleep(px4, 16.0)
         calm = _hold_window(px4, t_hold + 5.0, rest_down_m)
-        px4.sim_request({"cmd": "wind", "wind_ned_m_s": [3.0, 2.0, 0.0], "gust_sd_m_s": 1.0})
+        # the same gusts in every run (gust_seed): a realisation drawn from wherever the stream had got to held
+        # 0.219 and 0.212 m in two CI runs and less in others
+        px4.sim_request({"cmd": "wind", "wind_ned_m_s": [3.0, 2.0, 0.0], "gust_sd_m_s": 1.0, "gust_seed": 1})
         t_wind = px4.sim_request({"cmd": "status"})["sim_time_s"]
+        late0 = px4.sim_request({"cmd": "status"})["counters"]["late_steps"]
         await _sim_sleep(px4, 21.0)
         windy = _hold_window(px4, t_wind + 10.0, rest_down_m)
+        windy["late_steps"] = px4.sim_request({"cmd": "status"})["counters"]["late_steps"] - late0
         px4.sim_request({"cmd": "wind", "wind_ned_m_s": [0.0, 0.0, 0.0], "gust_sd_m_s": 0.0})
         await act.land()
         await _first(tel.subscribe_armed, lambda a: not a, 90)

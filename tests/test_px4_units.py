@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 from failsafe.core.events import Engaging
 from failsafe.daemon.dds import DdsInputError, motors_message, topic_prefix
@@ -129,6 +130,27 @@ def test_wind_changes_at_run_time_and_bad_wind_is_refused(cfg):
         core.set_wind([3.0, 2.0], 0.0)
     with pytest.raises(ValueError, match="gust_sd_m_s"):
         core.set_wind([0.0, 0.0, 0.0], -1.0)
+    with pytest.raises(ValueError, match=r"gust_seed = -1 \(allowed: an integer >= 0\)"):
+        core.set_wind([0.0, 0.0, 0.0], 1.0, -1)
+
+
+def test_a_seeded_gust_is_the_same_gust_whenever_it_is_asked_for(cfg):
+    """gust_seed: the gusts start again from calm on that seed, so a windy window does not depend on how far the
+    stream had got (the PX4 hover test's wind)."""
+    runs = []
+    for steps_before in (0, 137):
+        core = core_for(cfg)
+        core.set_wind([0.0, 0.0, 0.0], 1.0)
+        for _ in range(steps_before):
+            core.step()
+        core.set_wind([3.0, 2.0, 0.0], 1.0, 1)
+        gusts = []
+        for _ in range(50):
+            core.step()
+            gusts.append(core.physics.wind.gust_ned_m_s.copy())
+        runs.append(np.array(gusts))
+    assert_allclose(runs[0], runs[1], rtol=0, atol=0)
+    assert np.abs(runs[0]).max() > 0.0
 
 
 @pytest.mark.parametrize("sub", ["px4-sim", "px4-run"])

@@ -459,7 +459,7 @@ def test_sitl_px4_sim_serves_its_control_port_with_its_documented_flags(tmp_path
         ("check", [".venv/bin/ruff check .", ".venv/bin/ruff format --check .", ".venv/bin/lint-imports",
                    '.venv/bin/python -m pytest -m "not slow" -q -n 2']),
         ("test", [".venv/bin/ruff check .", ".venv/bin/ruff format --check .", ".venv/bin/lint-imports",
-                  ".venv/bin/python -m pytest -n 2 --dist loadfile --durations=25"]),
+                  ".venv/bin/python -m pytest -n 3 --dist loadfile --durations=25"]),
         ("demo", [".venv/bin/sitl scenario sitl:scenarios/hover_failure_x.toml --report out/demo/hover_failure_x.json --plots out/demo"]),
         ("demo-ardupilot", [".venv/bin/sitl ardupilot-fly --speedup 4 --work-dir out/ardupilot/run --report out/ardupilot/healthy.json"]),
         ("demo-ardupilot-failsafe", [".venv/bin/sitl ardupilot-failsafe --work-dir out/ardupilot/failsafe --report out/ardupilot/failsafe.json"]),

@@ -101,8 +101,11 @@ class ExternalPhysics:
     def _apply_health(self) -> None:
         apply_health(self.plant, [MOTOR_OFF if f else None for f in self.failed])
 
-    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float) -> None:
-        """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on."""
+    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
+        """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on; with ``gust_seed``
+        the gusts start again from calm on a generator of that seed (the same gusts whenever they are asked for)."""
+        if gust_seed is not None and not (isinstance(gust_seed, int) and not isinstance(gust_seed, bool) and gust_seed >= 0):
+            raise ValueError(f"gust_seed = {gust_seed!r} (allowed: an integer >= 0)")
         if len(wind_ned_m_s) != 3 or not all(
             isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= WIND_LIMIT_M_S for v in wind_ned_m_s
         ):
@@ -114,6 +117,9 @@ class ExternalPhysics:
         mean = tuple(float(v) for v in wind_ned_m_s)
         self.wind.mean_ned_m_s = np.array(mean)
         self.wind.gust_sd_m_s = float(gust_sd_m_s)
+        if gust_seed is not None:
+            self.wind.rng = np.random.default_rng(gust_seed)
+            self.wind.gust_ned_m_s = np.zeros(3)
         # a reset (ArduPilot restarting) keeps it
         self.sitl = replace(self.sitl, wind=replace(self.sitl.wind, wind_ned_m_s=mean, gust_sd_m_s=float(gust_sd_m_s)))
         self.events.append(f"t={self.t_s:.3f}s wind {list(mean)} m/s, gusts {gust_sd_m_s} m/s")
@@ -183,9 +189,10 @@ class ExternalBackend:
     def set_failed(self, motor: int, failed: bool) -> None:
         self.physics.set_failed(motor, failed)
 
-    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float) -> None:
-        """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on."""
-        self.physics.set_wind(wind_ned_m_s, gust_sd_m_s)
+    def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
+        """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on (``gust_seed``:
+        :meth:`ExternalPhysics.set_wind`)."""
+        self.physics.set_wind(wind_ned_m_s, gust_sd_m_s, gust_seed)
 
 
 # ---- configuration -----------------------------------------------------------------------

@@ -288,7 +288,7 @@ def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
     cmd = req.get("cmd")
     if cmd == "wind":
         try:
-            core.set_wind(req.get("wind_ned_m_s"), req.get("gust_sd_m_s", 0.0))
+            core.set_wind(req.get("wind_ned_m_s"), req.get("gust_sd_m_s", 0.0), req.get("gust_seed"))
         except (TypeError, ValueError) as exc:
             return {"error": str(exc)}
         return {"ok": True, "sim_time_s": core.t_s}
