@@ -320,6 +320,41 @@ def cmd_bound(args) -> int:
     return 0
 
 
+def cmd_soak(args) -> int:
+    from sitl.analysis.soak import load_campaign, main_soak, soak_flight
+
+    campaign = args.campaign
+    if campaign is not None and not Path(campaign).exists() and ":" not in campaign:
+        raise ConfigError("--campaign", "campaign", campaign, "an existing TOML file", "does not exist")
+    if args.jobs is not None and not 1 <= args.jobs <= 1024:
+        raise ConfigError("--jobs", "jobs", args.jobs, "1..1024", "is out of range")
+    c = load_campaign(campaign) if campaign else load_campaign()
+    if args.replay is not None:
+        if args.replay < 0:
+            raise ConfigError("--replay", "replay", args.replay, ">= 0 (a flight index of the report)", "is out of range")
+        r = soak_flight(args.seed, args.replay, campaign)
+        print(json.dumps(r["flight"]))
+        for k, (peak, first) in enumerate(zip(r["peak_best_cusum_s"], r["first_report"])):
+            print(f"replay {k}: peak CUSUM {peak:.6f} s" + (f", reported motor {first[1]} at {first[0]} s" if first else ""))
+        return 0
+    if not (math.isfinite(args.hours) and 0.0 < args.hours <= 100_000.0):
+        raise ConfigError("--hours", "hours", args.hours, "> 0 and <= 100000 h", "is out of range")
+    if args.report is None:
+        raise ConfigError("--report", "report", None, "a JSON path (required unless --replay)", "is missing")
+    r = main_soak(
+        args.hours, args.seed, args.jobs, args.dask, Path(args.report), Path(args.plots) if args.plots else None, campaign
+    )
+    f, h = r["failures"], r["half_threshold"]
+    print(f"soak: {r['flight_hours']:.1f} flight hours ({r['distinct_flights']} drawn flights x {c.replays} replays of "
+          f"{c.flight_s:g} s), false engagements {r['false_engagements']} (upper 95 %: {r['false_rate_upper95_per_hour']:.4f} per hour), "
+          f"at half the threshold {h['false_engagements']} ({h['false_rate_upper95_per_hour']:.4f} per hour); near misses "
+          f"{r['near_miss_count']}; peak CUSUM {r['peak_cusum_over_threshold_max']:.2f} of the threshold")  # fmt: skip
+    print(f"drawn real failures: {f['detected_right']} of {f['cases']} detected (right motor), median "
+          f"{f['median_latency_ms']} ms, max {f['max_latency_ms']} ms; {r['wall_s']:.0f} s wall")  # fmt: skip
+    print(f"wrote {args.report}" + (f" and {', '.join(r['plots'])}" if r.get("plots") else ""))
+    return 0
+
+
 def cmd_montecarlo(args) -> int:
     from sitl.analysis.montecarlo import main_montecarlo
 
@@ -666,6 +701,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="solve the optimal-control bound for K of the drawn cases: which were survivable, and the loop's survival of those",
     )
     sp.set_defaults(func=cmd_montecarlo)
+
+    sp = sub.add_parser(
+        "soak", help="the model detector's false engagements per flight hour on drawn healthy flights (docs/sitl.md)"
+    )
+    sp.add_argument("--hours", type=float, default=200.0, help="replayed flight hours (default 200)")
+    sp.add_argument("--seed", type=int, default=0, help="campaign seed")
+    sp.add_argument("--jobs", type=int, help="local worker processes (default: one per core; 1: in this process)")
+    sp.add_argument("--dask", metavar="ADDRESS", help="send the flights to this Dask scheduler")
+    sp.add_argument("--campaign", help="the drawn flights' TOML (default sitl:soak.toml)")
+    sp.add_argument("--report", help="JSON report")
+    sp.add_argument("--plots", help="folder for the ROC and peak plots (PNG)")
+    sp.add_argument("--replay", type=int, metavar="K", help="fly drawn flight K again and print each replay's peak (a near miss)")
+    sp.set_defaults(func=cmd_soak)
 
     rp = sub.add_parser("run", help="the vehicle process: MAVLink 2 over UDP (PX4 SITL ports), real time or lockstep")
     rp.add_argument("--config", help="SITL config TOML (default: the shipped sitl:sitl.toml)")

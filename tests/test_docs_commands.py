@@ -183,6 +183,7 @@ REGISTRY = [
     ),
     Entry("sitl montecarlo", ("tests/test_montecarlo.py::test_cli_bound_says_which_cases_were_survivable",), needs=("--bound",)),
     Entry("sitl min-altitude", ("tests/test_readme_commands.py::test_sitl_min_altitude_from_the_bound",), needs=("--bound",)),
+    Entry("sitl soak", ("tests/test_soak.py::test_sitl_soak_reports_rates_near_misses_roc_and_plots_as_a_fresh_process",)),
     # the firmware backends without the firmware: the servers our physics runs as
     Entry(
         "sitl ardupilot-json",

@@ -237,9 +237,13 @@ class ModelDetector:
         judged = thrust >= s.min_thrust_fraction * 4.0 * self.t_hover_n
         lost = [0.0] * 4
         scores = [0.0] * 4
-        for i, (sig, nrm) in enumerate(zip(self.sig, self.sig_norm)):
+        for i, (sig, nrm, w2) in enumerate(zip(self.sig, self.sig_norm, mean_w2)):
             p = sum(w * d * v for w, d, v in zip(self.weight, sig, r))
-            lost[i] = p / nrm / self.t_hover_n
+            # of the motor's own predicted thrust, and of its hover share when it runs below that: a weak motor or a
+            # chipped propeller misses a fixed fraction of its thrust, so under a hard manoeuvre's high command it
+            # misses more newtons than the drift allows of a hover share (the soak engaged 15 % weak motors), while
+            # a dead one misses all of it at any command
+            lost[i] = p / nrm / max(kt * w2, self.t_hover_n)
             scores[i] = p * p / nrm if p > 0.0 else 0.0
         best = max(range(4), key=lambda i: scores[i])
         out = []

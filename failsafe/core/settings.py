@@ -69,9 +69,10 @@ class ModelDetectionSettings:
     degraded_hold_s: float = spec(gt=0.0, le=60.0, unit="s", default=2.0)
     degraded_explained: float = spec(gt=0.0, le=1.0, default=0.8)
     # once engaged, the pair monitor: the same model held against the daemon's own birotor commands; a motor of the
-    # flying pair short of this fraction of a quad motor's hover thrust accumulates, to second_failure_threshold_s
-    # (0: no pair monitor; then a second failure is reported by the ESC evidence alone and never confirmed)
-    second_failure_drift: float = spec(gt=0.0, le=4.0, default=1.0)
+    # flying pair short of more than this fraction of its own predicted thrust accumulates, to
+    # second_failure_threshold_s (0: no pair monitor; then a second failure is reported by the ESC evidence alone and
+    # never confirmed)
+    second_failure_drift: float = spec(gt=0.0, le=1.0, default=0.7)
     second_failure_threshold_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.01)
 
 

@@ -533,32 +533,40 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, unit="run", disable=not enabled, smoothing=0.05)
 
 
-def campaign(runs: int, seed: int, jobs: int | None = None, dask_address: str | None = None, progress: bool = True) -> list[dict]:
-    """Every run's result, in run order."""
-    results: dict[int, dict] = {}
-    bar = _progress(runs, progress)
+def map_runs(
+    fn, arg_tuples: list[tuple], jobs: int | None = None, dask_address: str | None = None, progress: bool = True
+) -> list:
+    """``fn(*args)`` of every tuple, in their order: on a Dask scheduler, in this process (``jobs`` 1), or on local
+    worker processes; a progress bar counts them."""
+    results: dict[int, object] = {}
+    bar = _progress(len(arg_tuples), progress)
     if dask_address:
         from dask.distributed import Client
         from dask.distributed import as_completed as dask_completed
 
         with Client(dask_address) as client:
-            futures = client.map(run_case, [seed] * runs, list(range(runs)), pure=False)
+            futures = client.map(fn, *zip(*arg_tuples), pure=False) if arg_tuples else []
             index_of = {f.key: i for i, f in enumerate(futures)}
             for f in dask_completed(futures):
                 results[index_of[f.key]] = f.result()
                 bar.update(1)
     elif jobs == 1:
-        for i in range(runs):
-            results[i] = run_case(seed, i)
+        for i, args in enumerate(arg_tuples):
+            results[i] = fn(*args)
             bar.update(1)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(run_case, seed, i): i for i in range(runs)}
+            futures = {pool.submit(fn, *args): i for i, args in enumerate(arg_tuples)}
             for f in as_completed(futures):
                 results[futures[f]] = f.result()
                 bar.update(1)
     bar.close()
-    return [results[i] for i in range(runs)]
+    return [results[i] for i in range(len(arg_tuples))]
+
+
+def campaign(runs: int, seed: int, jobs: int | None = None, dask_address: str | None = None, progress: bool = True) -> list[dict]:
+    """Every run's result, in run order."""
+    return map_runs(run_case, [(seed, i) for i in range(runs)], jobs, dask_address, progress)
 
 
 def bound_campaign(seed: int, indices: list[int], offline_rows: list[dict], jobs: int | None, progress: bool) -> list[dict]:
