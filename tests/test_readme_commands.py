@@ -91,6 +91,8 @@ def test_failsafe_airframe(airframe):
     assert r.returncode == 0, r.stderr
     assert "birotor thrust-to-weight 1.214" in r.stdout
     assert "steady birotor spin" in r.stdout
+    # the paper's airframe models instant motors: the model detector's false alarms on real ones are said
+    assert ("warning: motor_time_constant_up_s/down_s are 0" in r.stdout) == airframe.endswith("/paper.toml"), r.stdout
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,11 @@ def cmd_airframe(args) -> int:
             f"  motor {m.number}: {m.angle_deg:6.1f} deg, {m.arm_length_m} m, {m.spin:>3}; opposite {af.opposite(m.number)}; "
             f"if it fails, motors {b.plus_motor} (+x_A) and {b.minus_motor} fly, arm frame at {math.degrees(b.arm_angle_rad):.0f} deg"
         )
+    if af.motor_lag_free:
+        # not a flyability check: the birotor flies on a lag-free file; the model detector misreads a real vehicle
+        print("  warning: motor_time_constant_up_s/down_s are 0: real motors lag tens of ms, and the model detector "
+              "holds the IMU against this file's lag (a lag-free file flying 40/65 ms motors raised 3 false detections "
+              "in 300 s of hard flight, docs/results.md): measure them (the rpm's response to a throttle step)")  # fmt: skip
     checks = flyability(af, load_limits(args.limits))
     print(f"flyability (limits {args.limits}):")
     for c in checks:
