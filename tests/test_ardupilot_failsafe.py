@@ -17,7 +17,7 @@ import time
 import pytest
 
 from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotSitl, find_arducopter
-from sitl.harness.ardupilot_flights import FAILSAFE_PARAMS, fly_failure
+from sitl.harness.ardupilot_flights import FAILSAFE_PARAMS, fly_degraded, fly_failure
 from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
 
 BINARY = find_arducopter()
@@ -66,6 +66,21 @@ def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle, motor):
     assert r["daemon_done"], "the daemon did not finish (touchdown ramp, disarm)"
     sitl_state = sitl.truth()
     assert sitl_state["touchdowns"][-1]["outcome"] == "landed", sitl_state["touchdowns"][-1]
+
+
+def test_a_chipped_propeller_is_reported_weak_and_never_engaged_on_real_arducopter(vehicle):
+    """Issue 20: degraded is not failed.  Motor 1's propeller loses 20 % of its thrust in a GUIDED hover of the real
+    ArduCopter: it flies on as a quad, and the daemon warns the GCS of a weak motor (its estimated loss about 0.2)
+    and never engages."""
+    sitl, gcs = vehicle
+    r = fly_degraded(sitl, gcs, 1, 0.8)
+    FIGURES.append(r)
+    assert not r["engaged"] and not r["detected"], r
+    assert [d["motor"] for d in r["motor_degraded"]] == [1], r
+    assert 0.12 <= r["motor_degraded"][0]["lost"] <= 0.28 and r["degraded_reported_after_s"] <= 5.0, r
+    assert any("motor 1 weak" in t for t in r["gcs_warnings"]), r["gcs_warnings"]
+    assert r["height_min_m"] > 4.5 and r["tilt_max_deg"] < 30.0, r  # the quad held its hover (measured 4.89 m, 15.7 deg)
+    assert r["land_touchdown"]["outcome"] == "landed", r
 
 
 def test_script_releases_the_motors_when_the_daemon_dies_mid_landing(vehicle):

@@ -168,6 +168,33 @@ def test_backend_side_failure_stops_the_motor(cfg):
         core.set_failed(5, True)
 
 
+def test_a_chipped_propeller_scales_its_thrust_and_drag_and_is_refused_out_of_range(cfg):
+    """The backends' ``motor`` request with ``thrust_scale``: that motor's thrust and drag torque scaled in the
+    physics (the rotor still turns), 1 restores it; a failure on top of it still stops the rotor."""
+    from sitl.backends.backend_io import control_reply
+    from sitl.model.physics import H_SCALE
+
+    core = quiet_core(cfg)
+    core.handle(packet(0))
+    reply = control_reply(core, {"cmd": "motor", "motor": 3, "thrust_scale": 0.8}, {}, ())
+    assert reply["ok"] and reply["thrust_scale"] == [1.0, 1.0, 0.8, 1.0]
+    assert list(core.physics.plant.health[:, H_SCALE]) == [1.0, 1.0, 0.8, 1.0]
+    for f in range(1, 400):
+        core.handle(packet(f, pwm=1600))
+    w = core.status()["motor_speed_rad_s"]
+    assert min(w) > 300.0  # the chipped rotor turns
+    core.set_failed(3, True)
+    assert core.physics.plant.health[2, H_SCALE] == 0.0
+    core.set_failed(3, False)
+    assert core.physics.plant.health[2, H_SCALE] == 0.8  # the chip outlives a restored failure
+    control_reply(core, {"cmd": "motor", "motor": 3, "thrust_scale": 1.0}, {}, ())
+    assert list(core.physics.plant.health[:, H_SCALE]) == [1.0] * 4
+    for bad, match in ((0.0, r"thrust_scale = 0.0 out of range \(allowed: > 0 and <= 1\)"), (1.5, "thrust_scale = 1.5"),
+                       ("x", "thrust_scale = 'x'")):  # fmt: skip
+        assert re.search(match, control_reply(core, {"cmd": "motor", "motor": 3, "thrust_scale": bad}, {}, ())["error"])
+    assert "motor = 7 out of range" in control_reply(core, {"cmd": "motor", "motor": 7, "thrust_scale": 0.9}, {}, ())["error"]
+
+
 def test_motor_lag_from_the_airframe_reaches_the_rotors(cfg):
     af = cfg.load_airframe()
     lag_fields = {f.name for f in dataclasses.fields(af)} & {"motor_time_constant_s", "motor_time_constant_up_s"}

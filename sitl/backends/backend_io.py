@@ -147,7 +147,14 @@ def control_reply(core: ExternalBackend, req: dict, io_status: dict, own: tuple[
     if cmd == "status":
         return {**core.status(), "mono_ns": time.monotonic_ns(), **io_status}
     if cmd == "motor":
-        motor, failed = req.get("motor"), req.get("failed")
+        motor = req.get("motor")
+        if "thrust_scale" in req:  # a chipped propeller or a weak motor (1: as the airframe file says)
+            try:
+                core.set_thrust_scale(motor, req["thrust_scale"])
+            except ValueError as exc:
+                return {"error": str(exc)}
+            return {"ok": True, "thrust_scale": core.physics.thrust_scale, "sim_time_s": core.t_s}
+        failed = req.get("failed")
         if not isinstance(failed, bool):
             return {"error": f"failed = {failed!r} (allowed: true or false)"}
         core.set_failed(motor, failed)

@@ -28,7 +28,7 @@ from failsafe.model.resources import resolve
 from failsafe.model.specs import ConfigError, spec
 from sitl.model.config import SitlConfig, load_sitl_config
 from sitl.model.failures import MOTOR_OFF, apply_health
-from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.physics import H_SCALE, X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
 from sitl.model.sensors import MeanAcceleration
 from sitl.model.start import resting_state
 from sitl.model.touchdown import AirborneTracker, Ground, Touchdown
@@ -60,6 +60,7 @@ class ExternalPhysics:
         self.env = sitl.wind.environment(self.ground_down_m)
         self.ground = Ground(airframe, self.ground_down_m)
         self.failed = [False] * 4
+        self.thrust_scale = [1.0] * 4  # a chipped propeller or a weak motor: its thrust and drag torque scaled
         self.counters: dict[str, int] = {"frames": 0}
         self.touchdowns: list[dict] = []
         self.events: list[str] = []
@@ -98,8 +99,21 @@ class ExternalPhysics:
             self.events.append(f"t={self.t_s:.3f}s motor {motor} {'OFF (backend)' if failed else 'restored'}")
         self._apply_health()
 
+    def set_thrust_scale(self, motor: int, scale: float) -> None:
+        """A chipped propeller or a weak motor: ``motor``'s thrust and drag torque at a given speed times ``scale``
+        (1: as its airframe file says); the autopilot flies on."""
+        if not (isinstance(motor, int) and 1 <= motor <= 4):
+            raise ValueError(f"motor = {motor!r} out of range (allowed: 1..4)")
+        if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.0 < scale <= 1.0):
+            raise ValueError(f"thrust_scale = {scale!r} out of range (allowed: > 0 and <= 1)")
+        if self.thrust_scale[motor - 1] != float(scale):
+            self.thrust_scale[motor - 1] = float(scale)
+            self.events.append(f"t={self.t_s:.3f}s motor {motor} thrust x{scale:g}")
+        self._apply_health()
+
     def _apply_health(self) -> None:
         apply_health(self.plant, [MOTOR_OFF if f else None for f in self.failed])
+        self.plant.health[:, H_SCALE] *= self.thrust_scale
 
     def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
         """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on; with ``gust_seed``
@@ -188,6 +202,9 @@ class ExternalBackend:
 
     def set_failed(self, motor: int, failed: bool) -> None:
         self.physics.set_failed(motor, failed)
+
+    def set_thrust_scale(self, motor: int, scale: float) -> None:
+        self.physics.set_thrust_scale(motor, scale)
 
     def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
         """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on (``gust_seed``:

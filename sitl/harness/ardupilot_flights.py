@@ -285,6 +285,61 @@ def fly_failure(
             gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
 
 
+def fly_degraded(sitl: ArduPilotSitl, gcs: Gcs, motor: int, thrust_scale: float = 0.8, *, alt_m: float = 5.0,
+                 hover_s: float = 4.0, watch_s: float = 8.0, config: Path = DAEMON_CONFIG, log=print) -> dict:  # fmt: skip
+    """Degraded is not failed: the daemon monitors a GUIDED hover at ``alt_m``; ``motor``'s propeller is chipped
+    in the physics (its thrust and drag torque times ``thrust_scale``); ArduCopter flies on as a quad for ``watch_s``
+    of sim time, then LANDs.  What the daemon said (``motor_degraded``, any detection or engagement) and how the
+    vehicle held its hover, from the physics."""
+    if not 1 <= motor <= 4:
+        raise ArduPilotError(f"motor = {motor} out of range (allowed: 1..4)")
+    out: dict = {"motor": motor, "thrust_scale": thrust_scale}
+    sitl.control.repair_motors()
+    if gcs.armed():
+        gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
+    daemon = start_daemon(sitl, config=config, name=f"degraded{motor}")
+    try:
+        daemon.wait("vehicle_found", 30.0)
+        home_down = rest_down_m(sitl)
+        n_td = len(sitl.truth()["touchdowns"])
+        take_off(sitl, gcs, alt_m, home_down)
+        sim_wait(sitl, hover_s)
+        out["degraded_at_sim_s"] = sitl.backend_request({"cmd": "motor", "motor": motor, "thrust_scale": thrust_scale})[
+            "sim_time_s"
+        ]
+        log(f"motor {motor} chipped: thrust x{thrust_scale:g} at {home_down - sitl.truth()['pos_ned_m'][2]:.2f} m")
+        rows = sim_wait(sitl, watch_s)
+        heights = [home_down - r["pos_ned_m"][2] for r in rows]
+        out["height_min_m"], out["height_max_m"] = min(heights), max(heights)
+        out["tilt_max_deg"] = max(
+            math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2))))) for q in (r["quat_wxyz"] for r in rows)
+        )
+        events = list(daemon.events)
+        weak = [e for _, e in events if e.get("event") == "motor_degraded"]
+        out["motor_degraded"] = [{"motor": e.get("motor"), "lost": e.get("lost_thrust_fraction"), "time_s": e.get("time_s")}
+                                 for e in weak]  # fmt: skip
+        out["degraded_reported_after_s"] = None if not weak else round(weak[0]["time_s"] - out["degraded_at_sim_s"], 3)
+        out["detected"] = [e.get("motor") for _, e in events if e.get("event") == "detected"]
+        out["engaged"] = any(e.get("event") == "engaging" for _, e in events)
+        out["gcs_warnings"] = [t for _, t in gcs.texts if "weak" in t]
+        gcs.set_mode("LAND")
+        deadline = time.monotonic() + 60.0
+        while len(sitl.truth()["touchdowns"]) <= n_td:
+            if time.monotonic() > deadline:
+                raise ArduPilotError("LAND did not reach the ground with the chipped propeller")
+            time.sleep(0.05)
+        out["land_touchdown"] = sitl.truth()["touchdowns"][n_td]
+        gcs.wait(lambda: not gcs.armed(), 20.0, "ArduPilot's disarm after LAND")
+        log(f"degraded flight: {out}")
+        return out
+    finally:
+        daemon.stop()
+        sitl.control.repair_motors()
+        if gcs.armed():
+            gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+
+
 # ---- command line --------------------------------------------------------------------------
 
 

@@ -224,9 +224,10 @@ class ControlPort:
         return reply
 
     def repair_motors(self) -> None:
-        """Every motor running again (the simulator's ``motor`` request, motors 1..4)."""
+        """Every motor running again at its file's thrust (the simulator's ``motor`` request, motors 1..4)."""
         for m in range(1, 5):
             self.request({"cmd": "motor", "motor": m, "failed": False})
+            self.request({"cmd": "motor", "motor": m, "thrust_scale": 1.0})
 
     def close(self) -> None:
         self.sock.close()
