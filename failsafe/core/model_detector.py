@@ -212,11 +212,10 @@ class ModelDetector:
 
     # ---- the test ----------------------------------------------------------------
 
-    def _judge(self, t, dt, g0, g1, sf, mean_w2, dw) -> list[Detection]:
-        s = self.s
-        ix, iy, iz = self.inertia
+    def motor_terms(self, dt: float, mean_w2, dw) -> tuple[float, float, float, float, float, float]:
+        """What the rotors give over the interval, from the motor model: total thrust (N), the torques about
+        body x, y, z (N m), the rotors' z momentum at its middle and its rate (sitl/analysis/soak.py replays it)."""
         kt, kq, ip = self.kt, self.kq, self.ip
-        ox, oy, oz = ((a + b) * 0.5 for a, b in zip(g0, g1))
         thrust = tx = ty = tz = hz = hdz = 0.0
         for (x, y, sgn), w2, dwi, wi in zip(self.geom, mean_w2, dw, self.motor.w):
             ti = kt * w2
@@ -226,6 +225,14 @@ class ModelDetector:
             tz -= sgn * kq * w2
             hz += sgn * ip * (wi - 0.5 * dwi)
             hdz += sgn * ip * dwi / dt
+        return thrust, tx, ty, tz, hz, hdz
+
+    def _judge(self, t, dt, g0, g1, sf, mean_w2, dw) -> list[Detection]:
+        s = self.s
+        ix, iy, iz = self.inertia
+        kt = self.kt
+        ox, oy, oz = ((a + b) * 0.5 for a, b in zip(g0, g1))
+        thrust, tx, ty, tz, hz, hdz = self.motor_terms(dt, mean_w2, dw)
         fox, foy, foz = self.friction
         ax = (-(oy * iz * oz - oz * iy * oy) - oy * hz - fox * ox + tx) / ix
         ay = (-(oz * ix * ox - ox * iz * oz) + ox * hz - foy * oy + ty) / iy

@@ -299,17 +299,8 @@ def _motor_terms(det: ModelDetector, rec: Recording) -> list:
     captured = {}
 
     def judge(t, dt, g0, g1, sf, mean_w2, dw):
-        kt, kq, ip = det.kt, det.kq, det.ip
-        thrust = tx = ty = tz = hz = hdz = 0.0
-        for (x, y, sgn), w2, dwi, wi in zip(det.geom, mean_w2, dw, det.motor.w):
-            ti = kt * w2
-            thrust += ti
-            tx -= y * ti
-            ty += x * ti
-            tz -= sgn * kq * w2
-            hz += sgn * ip * (wi - 0.5 * dwi)
-            hdz += sgn * ip * dwi / dt
-        out.append((captured["k"], dt, thrust, tx, ty, tz, hz, hdz, [max(kt * w2, det.t_hover_n) for w2 in mean_w2]))
+        share_n = [max(det.kt * w2, det.t_hover_n) for w2 in mean_w2]
+        out.append((captured["k"], dt, *det.motor_terms(dt, mean_w2, dw), share_n))
         return []
 
     det._judge = judge  # the same motor model and sample bookkeeping; the test itself is replay()'s

@@ -147,6 +147,25 @@ def _sim_at(rows: list, mono_ns: int) -> float | None:
     return t
 
 
+def _on_the_ground_repaired(sitl: ArduPilotSitl, gcs: Gcs) -> None:
+    """Before a flight: every motor at its file's thrust and ArduCopter disarmed."""
+    sitl.control.repair_motors()
+    if gcs.armed():
+        gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
+
+
+def _hover_monitored(sitl: ArduPilotSitl, gcs: Gcs, daemon: Daemon, alt_m: float, hover_s: float) -> tuple[float, int]:
+    """The daemon has found the vehicle; GUIDED take-off to ``alt_m`` and ``hover_s`` of sim time there: the rest
+    height (NED down, m) and the touchdowns so far."""
+    daemon.wait("vehicle_found", 30.0)
+    home_down = rest_down_m(sitl)
+    n_td = len(sitl.truth()["touchdowns"])
+    take_off(sitl, gcs, alt_m, home_down)
+    sim_wait(sitl, hover_s)
+    return home_down, n_td
+
+
 def fly_failure(
     sitl: ArduPilotSitl,
     gcs: Gcs,
@@ -172,17 +191,10 @@ def fly_failure(
     if via not in ("backend", "param"):
         raise ArduPilotError(f"via = {via!r} (allowed: backend, param)")
     out: dict = {"motor": motor, "via": via}
-    sitl.control.repair_motors()
-    if gcs.armed():
-        gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
-        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
+    _on_the_ground_repaired(sitl, gcs)
     daemon = start_daemon(sitl, config=config, name=name or f"motor{motor}")
     try:
-        daemon.wait("vehicle_found", 30.0)
-        home_down = rest_down_m(sitl)
-        n_td = len(sitl.truth()["touchdowns"])
-        take_off(sitl, gcs, alt_m, home_down)
-        sim_wait(sitl, hover_s)
+        home_down, n_td = _hover_monitored(sitl, gcs, daemon, alt_m, hover_s)
         st = sitl.truth()
         site = st["pos_ned_m"]
         out["failure_height_m"] = home_down - site[2]
@@ -294,17 +306,10 @@ def fly_degraded(sitl: ArduPilotSitl, gcs: Gcs, motor: int, thrust_scale: float 
     if not 1 <= motor <= 4:
         raise ArduPilotError(f"motor = {motor} out of range (allowed: 1..4)")
     out: dict = {"motor": motor, "thrust_scale": thrust_scale}
-    sitl.control.repair_motors()
-    if gcs.armed():
-        gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
-        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
+    _on_the_ground_repaired(sitl, gcs)
     daemon = start_daemon(sitl, config=config, name=f"degraded{motor}")
     try:
-        daemon.wait("vehicle_found", 30.0)
-        home_down = rest_down_m(sitl)
-        n_td = len(sitl.truth()["touchdowns"])
-        take_off(sitl, gcs, alt_m, home_down)
-        sim_wait(sitl, hover_s)
+        home_down, n_td = _hover_monitored(sitl, gcs, daemon, alt_m, hover_s)
         out["degraded_at_sim_s"] = sitl.backend_request({"cmd": "motor", "motor": motor, "thrust_scale": thrust_scale})[
             "sim_time_s"
         ]
