@@ -467,12 +467,15 @@ def tilted(t, tilt_deg):
     )
 
 
-def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_s=0.0, seconds=1.0):
+def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_s=0.0, seconds=1.0, settings=SETTINGS,
+                           vehicle_outputs=True):  # fmt: skip
     """The machine flying our physics (sitl/model/physics.py, paper_x) from a 5 m hover: motor ``first`` loses its
     propeller and is reported at once; ``second`` (if any) loses its propeller ``second_at_s`` later and is reported
     by its ESC ``report_after_s`` after that (None: never reported).  Each command acts when the machine says it will
-    (effect_time_s); the IMU (gyro, mean specific force) closes each 10 ms sample.  Returns the machine and the
-    actions after the engagement, each with the vehicle time it came at."""
+    (effect_time_s); the IMU (gyro, mean specific force) closes each 10 ms sample.  ``vehicle_outputs`` False: the
+    machine never heard the quad's own outputs (the rotors' speeds at the engagement unknown).  Returns the machine,
+    the actions after the engagement, each with the vehicle time it came at, and the pair monitor's highest CUSUM
+    of evidence (s) after each IMU sample."""
     from collections import deque
 
     from sitl.model.failures import PROPELLER_LOSS, apply_health
@@ -494,9 +497,10 @@ def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_
         kinds = [PROPELLER_LOSS if i + 1 in (first, motor) and i + 1 in lost else None for i in range(4)]
         apply_health(plant, kinds)
 
-    m = FailsafeMachine(SETTINGS, AIRFRAME, GAINS)
+    m = FailsafeMachine(settings, AIRFRAME, GAINS)
     m.on_status(True, False, 3, 2, 0.0)
-    m.on_outputs(t0 - 0.5, [wq / wmax] * 4)  # the quad's own outputs: what the rotors have at the engagement
+    if vehicle_outputs:
+        m.on_outputs(t0 - 0.5, [wq / wmax] * 4)  # the quad's own outputs: what the rotors have at the engagement
     m.on_sample(now_sample(t0), 0.0)
     lost = {first}
     lose(first)
@@ -504,6 +508,7 @@ def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_
     log, pending, applied = [], deque(), [wq] * 4
     accel = MeanAcceleration(plant.x[X_VEL : X_VEL + 3])
     reported = False
+    peak = 0.0
     for k in range(int(round(seconds / dt))):
         t = t0 + k * dt
         for a in acts:
@@ -524,20 +529,31 @@ def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_
         x = plant.x
         sf = specific_force_frd(x[X_QUAT : X_QUAT + 4], accel.end(x[X_VEL : X_VEL + 3], dt), AIRFRAME.gravity_m_s2)
         acts = m.on_imu(t1, tuple(x[X_OMEGA : X_OMEGA + 3]), sf)
+        peak = max(peak, max(m.pair_monitor.cusum)) if m.pair_monitor is not None else peak
         if second is not None and report_after_s is not None and not reported and t1 - t0 >= second_at_s + report_after_s:
             reported = True
             acts += m.on_detection(detection(second, t=t1), t1 - t0)
         acts += m.on_sample(now_sample(t1), t1 - t0)
-    return m, log
+    return m, log, peak
 
 
-def test_the_birotor_in_physics_lands_on_without_a_second_failure():
+NO_PREDICTION = dataclasses.replace(SETTINGS, control=dataclasses.replace(SETTINGS.control, predict_state=False))
+
+
+@pytest.mark.parametrize(
+    "settings, vehicle_outputs",
+    [(SETTINGS, True), (SETTINGS, False), (NO_PREDICTION, True)],
+    ids=["predicted", "no_vehicle_outputs", "no_prediction"],
+)
+def test_the_birotor_in_physics_lands_on_without_a_second_failure(settings, vehicle_outputs):
     """Our physics and the machine: the capture and the descent raise no second failure (the pair monitor, the model
-    held against our own commands, stays quiet over the flying pair)."""
-    m, log = fly_birotor_in_physics(2, seconds=2.0)
+    held against our own commands, stays quiet over the flying pair).  Where it does not know the rotors' speeds at
+    the engagement (no outputs of the quad's heard, or no state prediction to keep them), it gathers no evidence
+    until our commands have acted: assumed at our first command, the lagging rotors read as 0.0014 s of it."""
+    m, log, peak = fly_birotor_in_physics(2, seconds=2.0, settings=settings, vehicle_outputs=vehicle_outputs)
     assert m.phase is Phase.LANDING, [a for _, a in log if not isinstance(a, Override)]
     assert not [a for _, a in log if isinstance(a, ev.SecondFailureOutOfScope | ev.Unflyable | ev.Aborted)]
-    assert max(m.pair_monitor.state.cusum_s) < SETTINGS.detection.model.second_failure_threshold_s
+    assert peak < 0.1 * SETTINGS.detection.model.second_failure_threshold_s, peak
 
 
 @pytest.mark.parametrize("first, second", [(a, b) for a in range(1, 5) for b in range(1, 5) if a != b])
@@ -547,7 +563,7 @@ def test_a_second_failure_over_every_pair(first, second):
     (one rotor left, or two adjacent lost): the GCS hears at the ESC's report, and the pair monitor's own report of
     the same motor confirms it within 100 ms of the loss: control goes back to the autopilot."""
     opposite = AIRFRAME.birotor(first).off_motors[1]
-    m, log = fly_birotor_in_physics(first, second, report_after_s=0.02, seconds=1.2 if second == opposite else 0.8)
+    m, log, _ = fly_birotor_in_physics(first, second, report_after_s=0.02, seconds=1.2 if second == opposite else 0.8)
     said = [(t, a) for t, a in log if isinstance(a, ev.SecondFailureSameAxis | ev.SecondFailureOutOfScope)]
     if second == opposite:
         assert [type(a).__name__ for _, a in said] == ["SecondFailureSameAxis"] and said[0][1].gcs_text() is None
@@ -775,7 +791,7 @@ def test_without_esc_telemetry_the_pair_monitor_and_the_tilt_confirm_a_second_fa
     """No ESC reports the second propeller lost: the pair monitor's report alone tells the GCS, and the thrust axis
     passing engage.unflyable_tilt_deg confirms it (the two sources)."""
     second = AIRFRAME.birotor(2).plus_motor
-    m, log = fly_birotor_in_physics(2, second, report_after_s=None, seconds=1.5)
+    m, log, _ = fly_birotor_in_physics(2, second, report_after_s=None, seconds=1.5)
     (said,) = [(t, a) for t, a in log if isinstance(a, ev.SecondFailureOutOfScope)]
     assert said[1].source == "model" and said[1].motor == second and said[0] - 0.5 <= 0.05, said
     (unflyable,) = [(t, a) for t, a in log if isinstance(a, ev.Unflyable)]

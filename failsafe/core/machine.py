@@ -60,8 +60,9 @@ MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
 MAV_CMD_DO_SET_MODE = 176
 MAV_RESULT_ACCEPTED = 0
-# after a telemetry gap (flown on the safe descent, which the pair monitor does not know) its rotor model starts at
-# our next command: it judges again after this many motor time constants, when the rotors are there
+# when the pair monitor does not know the rotors' speeds (engaged with no outputs of the vehicle's in the prediction's
+# history, or after a telemetry gap flown on the safe descent) its rotor model starts at our next command: it judges
+# after this many motor time constants, when the rotors are there
 PAIR_SETTLE_TIME_CONSTANTS = 5.0
 
 
@@ -187,7 +188,8 @@ class FailsafeMachine:
         self.second_reports: dict[int, Detection] = {}  # motor -> the first ESC/rpm/autopilot report of it (flying pair)
         self.pair_monitor: ModelDetector | None = None  # from the engagement: the model against our own commands
         self.pair_model: dict[int, Detection] = {}  # motor -> the pair monitor's report of it
-        self.pair_judge_from_s = -math.inf  # vehicle clock: its reports count from here (after a telemetry gap)
+        # vehicle clock: its evidence counts from here; None: from PAIR_SETTLE_TIME_CONSTANTS after our next command
+        self.pair_judge_from_s: float | None = -math.inf
         self.controller = None
         self.birotor = None
         self.landing: LandingPlan | None = None
@@ -244,10 +246,12 @@ class FailsafeMachine:
         pm = ModelDetector(dataclasses.replace(s, command_delay_s=0.0, cusum_drift=s.second_failure_drift,
                                                cusum_threshold_s=s.second_failure_threshold_s, degraded_fraction=0.0),
                            self.airframe)  # fmt: skip
-        if sample is not None and self.predictor is not None:
-            w = self.predictor.rotor_speeds_at(sample.time_s)
-            if w is not None:
-                pm.on_outputs(sample.time_s, [v / self.airframe.motor_speed_max_rad_s for v in w])
+        w = self.predictor.rotor_speeds_at(sample.time_s) if sample is not None and self.predictor is not None else None
+        if w is not None:
+            pm.on_outputs(sample.time_s, [v / self.airframe.motor_speed_max_rad_s for v in w])
+            self.pair_judge_from_s = -math.inf
+        else:
+            self.pair_judge_from_s = None  # the rotors' speeds are not known: judged once ours have acted
         return pm
 
     def on_imu(self, time_s: float, gyro_frd_rad_s, specific_force_frd_m_s2) -> list:
@@ -260,13 +264,16 @@ class FailsafeMachine:
         if self.height_below_model_min_m() is not None:
             pm.clear_evidence()
             return []
+        dets = pm.on_imu(time_s, gyro_frd_rad_s, specific_force_frd_m_s2)
+        if self.pair_judge_from_s is None or time_s < self.pair_judge_from_s:
+            for det in dets:  # its rotor model is still catching up with the real rotors: no evidence yet
+                pm.forget(det.motor)
+            pm.clear_evidence()
+            return []
         acts: list = []
-        for det in pm.on_imu(time_s, gyro_frd_rad_s, specific_force_frd_m_s2):
+        for det in dets:
             if det.motor in self.birotor.off_motors or det.motor in self.pair_model:
-                continue  # the pair we turned off: judged for nothing
-            if time_s < self.pair_judge_from_s:
-                pm.forget(det.motor)  # its rotors' speeds are being learned again after a gap
-                continue
+                continue  # the pair we turned off, or a motor it reported already
             self.pair_model[det.motor] = det
             acts += self.on_detection(det, math.nan)
             if self.phase not in ACTIVE_PHASES:
@@ -463,9 +470,7 @@ class FailsafeMachine:
             if self.pair_monitor is not None:
                 # nor in the pair monitor's: its rotors start at our next command and are judged once they are there
                 self.pair_monitor.reset()
-                self.pair_judge_from_s = sample.time_s + PAIR_SETTLE_TIME_CONSTANTS * max(
-                    self.airframe.motor_time_constant_up_s, self.airframe.motor_time_constant_down_s, self.dt_s
-                )
+                self.pair_judge_from_s = None
             acts.append(ev.TelemetryResumed(sample.time_s, self.controller is not None))
         acts += acts_blind
         if self.phase in (Phase.ENGAGING, Phase.LANDING) and self.engage_time_s is None:
@@ -644,6 +649,10 @@ class FailsafeMachine:
         if self.pair_monitor is not None:
             wmax = self.airframe.motor_speed_max_rad_s
             self.pair_monitor.on_outputs(t_eff, [min(max(w / wmax, 0.0), 1.0) for w in out.motor_speed_cmd_rad_s])
+            if self.pair_judge_from_s is None:
+                af = self.airframe
+                settle_s = PAIR_SETTLE_TIME_CONSTANTS * max(af.motor_time_constant_up_s, af.motor_time_constant_down_s, self.dt_s)
+                self.pair_judge_from_s = t_eff + settle_s
         st = sample.state
         self.internals = Internals(
             sample.time_s,
