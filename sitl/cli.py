@@ -323,9 +323,7 @@ def cmd_bound(args) -> int:
 def cmd_soak(args) -> int:
     from sitl.analysis.soak import load_campaign, main_soak, soak_flight
 
-    campaign = args.campaign
-    if campaign is not None and not Path(campaign).exists() and ":" not in campaign:
-        raise ConfigError("--campaign", "campaign", campaign, "an existing TOML file", "does not exist")
+    campaign = args.campaign  # a missing or malformed file is named by load_campaign
     if args.jobs is not None and not 1 <= args.jobs <= 1024:
         raise ConfigError("--jobs", "jobs", args.jobs, "1..1024", "is out of range")
     c = load_campaign(campaign) if campaign else load_campaign()

@@ -200,6 +200,18 @@ def failure_case(
     }
 
 
+def reached(pos_ned_m, target_ned_m, within_m: float = 0.5) -> bool:
+    """The vehicle is within ``within_m`` of the waypoint, horizontally and vertically."""
+    return bool(np.linalg.norm(pos_ned_m[:2] - target_ned_m[:2]) < within_m and abs(pos_ned_m[2] - target_ned_m[2]) < within_m)
+
+
+def next_waypoint(pos_ned_m, rng: np.random.Generator, leg_m=(20.0, 50.0)) -> np.ndarray:
+    """The next leg's waypoint: ``leg_m`` away in a random direction, at 8-40 m of height (NED, m)."""
+    ang = rng.uniform(0, 2 * math.pi)
+    dist = rng.uniform(*leg_m)
+    return np.array((pos_ned_m[0] + dist * math.cos(ang), pos_ned_m[1] + dist * math.sin(ang), -rng.uniform(8.0, 40.0)))
+
+
 def healthy_flight(model, gains, settings, flight: Flight, seed: int, duration_s: float = 600.0, leg_m=(20.0, 50.0)) -> dict:
     """Aggressive healthy flight: full-speed legs between random waypoints (the position
     loop saturates at the speed limit and brakes hard at each), in wind and gusts."""
@@ -215,13 +227,11 @@ def healthy_flight(model, gains, settings, flight: Flight, seed: int, duration_s
     vmax = gains.max_vel_xy_m_s
     for _ in range(int(round(duration_s / h.dt))):
         pos = h.plant.x[X_POS : X_POS + 3]
-        if np.linalg.norm(pos[:2] - target[:2]) < 0.5 and abs(pos[2] - target[2]) < 0.5:
+        if reached(pos, target):
             legs += 1
             full_speed_legs += leg_peak > 0.95 * vmax
             leg_peak = 0.0
-            ang = rng.uniform(0, 2 * math.pi)
-            dist = rng.uniform(*leg_m)
-            target = np.array((pos[0] + dist * math.cos(ang), pos[1] + dist * math.sin(ang), -rng.uniform(8.0, 40.0)))
+            target = next_waypoint(pos, rng, leg_m)
         h.step(tuple(target), (0.0, 0.0, 0.0), yaw_sp=0.0)
         sp = float(np.linalg.norm(h.plant.x[X_VEL : X_VEL + 2]))
         leg_peak = max(leg_peak, sp)

@@ -36,7 +36,7 @@ from failsafe.model.airframe import Airframe, load_airframe
 from failsafe.model.resources import data_file, resolve
 from failsafe.model.rotation import tilt_deg
 from failsafe.model.specs import ConfigError, load, spec
-from sitl.analysis.detector_study import ACCEL_SD_M_S2, GYRO_SD_RAD_S, Flight, Harness
+from sitl.analysis.detector_study import ACCEL_SD_M_S2, GYRO_SD_RAD_S, Flight, Harness, next_waypoint, reached
 from sitl.model.config import load_sitl_config
 from sitl.model.physics import H_SCALE, P_MASS, X_POS, X_QUAT
 
@@ -135,7 +135,7 @@ class Recording:
     specific_force_frd_m_s2: np.ndarray  # (N, 3)
     outputs_t_s: np.ndarray  # (M,)
     outputs: np.ndarray  # (M, 4), fractions of w_max as MAVLink carries them (float32)
-    events: list  # (t_s, "imu" index | "out" index) in the order the harness fed them
+    events: list  # ("imu" | "out", index into the arrays above), in the order the harness fed them
     saturated_fraction: float = 0.0  # of the samples with a motor commanded at its maximum
     max_tilt_deg: float = 0.0
 
@@ -147,7 +147,6 @@ class _Recorder:
         self.imu: list = []
         self.out: list = []
         self.order: list = []
-        self.state = None
 
     def on_imu(self, t, gyro, sf):
         self.order.append(("imu", len(self.imu)))
@@ -182,9 +181,8 @@ def fly(model: Airframe, c: SoakCampaign, d: dict) -> Recording:
     settings = load_settings(FAILSAFE_CONFIG).detection.model
     h = Harness(model, gains, settings, flight, d["flight_seed"])
     rec = _Recorder()
-    first_cmd = h.cmd
     h.detector = rec
-    rec.on_outputs(0.0, tuple(float(np.float32(x)) for x in first_cmd))
+    rec.on_outputs(0.0, h.cmd)  # the harness's first command, as its own detector got it
     rng = np.random.default_rng(np.random.SeedSequence(d["flight_seed"]).spawn(1)[0])
     target = np.array((0.0, 0.0, -20.0))
     mass0 = float(h.plant.p[P_MASS])
@@ -199,10 +197,8 @@ def fly(model: Airframe, c: SoakCampaign, d: dict) -> Recording:
             h.plant.p[P_MASS] = mass0 * (1.0 - d["payload_drop"]["fraction"])
             dropped = True
         pos = h.plant.x[X_POS : X_POS + 3]
-        if np.linalg.norm(pos[:2] - target[:2]) < 0.5 and abs(pos[2] - target[2]) < 0.5:
-            ang = rng.uniform(0, 2 * math.pi)
-            dist = rng.uniform(20.0, 50.0)
-            target = np.array((pos[0] + dist * math.cos(ang), pos[1] + dist * math.sin(ang), -rng.uniform(8.0, 40.0)))
+        if reached(pos, target):
+            target = next_waypoint(pos, rng)
         h.step(tuple(target), (0.0, 0.0, 0.0), yaw_sp=0.0)
         saturated += max(h.cmd) >= 0.999
         max_tilt = max(max_tilt, tilt_deg(h.plant.x[X_QUAT : X_QUAT + 4]))
@@ -212,7 +208,7 @@ def fly(model: Airframe, c: SoakCampaign, d: dict) -> Recording:
         np.array([r[1] for r in imu]),
         np.array([r[2] for r in imu]),
         np.array([r[0] for r in rec.out]),
-        np.array([r[1] for r in rec.out]),
+        np.array([r[1] for r in rec.out], dtype=np.float32).astype(float),  # ACTUATOR_OUTPUT_STATUS's float32
         rec.order,
         saturated / n,
         max_tilt,
@@ -273,7 +269,7 @@ def replay(rec: Recording, model: Airframe, settings: ModelDetectionSettings, gy
         raw[:, 3] = sf[:, k, 2] + thrust / det.mass
         r = raw - baseline
         p = r @ w_sig.T  # (R, 4 motors)
-        lost = p / nrm / np.array(share_n)
+        lost = p / nrm / share_n
         if thrust >= s.min_thrust_fraction * 4.0 * det.t_hover_n:
             scores = np.where(p > 0.0, p * p / nrm, 0.0)
             best = np.argmax(scores, axis=1)
@@ -299,7 +295,7 @@ def _motor_terms(det: ModelDetector, rec: Recording) -> list:
     captured = {}
 
     def judge(t, dt, g0, g1, sf, mean_w2, dw):
-        share_n = [max(det.kt * w2, det.t_hover_n) for w2 in mean_w2]
+        share_n = np.array([max(det.kt * w2, det.t_hover_n) for w2 in mean_w2])
         out.append((captured["k"], dt, *det.motor_terms(dt, mean_w2, dw), share_n))
         return []
 
@@ -388,7 +384,8 @@ def upper95_per_hour(events: int, hours: float) -> float:
     return float(chi2.ppf(0.95, 2 * (events + 1)) / 2.0 / hours)
 
 
-def build_report(flights: list[dict], failures: list[dict], c: SoakCampaign, threshold_s: float, seed: int) -> dict:
+def build_report(flights: list[dict], failures: list[dict], c: SoakCampaign, threshold_s: float, seed: int,
+                 campaign_path=None) -> dict:  # fmt: skip
     hours = sum(len(f["peak_best_cusum_s"]) for f in flights) * c.flight_s / 3600.0
     peaks = [(p, f["flight"], k) for f in flights for k, p in enumerate(f["peak_best_cusum_s"])]
 
@@ -428,7 +425,13 @@ def build_report(flights: list[dict], failures: list[dict], c: SoakCampaign, thr
         },  # fmt: skip
         "peak_cusum_over_threshold_max": round(max((p for p, _, _ in peaks), default=0.0) / threshold_s, 4),
         "near_misses": [
-            {"peak_cusum_s": p, "flight": fl, "replay": k, "replay_with": f"sitl soak --replay {fl['index']} --seed {seed}"}
+            {
+                "peak_cusum_s": p,
+                "flight": fl,
+                "replay": k,
+                "replay_with": f"sitl soak --replay {fl['index']} --seed {seed}"
+                + ("" if campaign_path is None else f" --campaign {campaign_path}"),
+            }
             for p, fl, k in near[:50]
         ],  # fmt: skip
         "near_miss_count": len(near),
@@ -522,7 +525,7 @@ def main_soak(hours: float, seed: int, jobs: int | None, dask_address: str | Non
     n_fail = len(FAILURE_MOTORS) * len(FAILURE_KINDS) * len(FAILURE_SPEEDS_M_S) * FAILURE_SEEDS
     failures = map_runs(failure_trace, [(seed, i, cp) for i in range(n_fail)], jobs, dask_address, progress)
     threshold = load_settings(FAILSAFE_CONFIG).detection.model.cusum_threshold_s
-    report = build_report(flights, failures, c, threshold, seed)
+    report = build_report(flights, failures, c, threshold, seed, cp)
     report["wall_s"] = round(time.monotonic() - t0, 1)
     report_path = Path(report_path)
     report_path.parent.mkdir(parents=True, exist_ok=True)

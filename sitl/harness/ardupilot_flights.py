@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from failsafe.model.resources import data_file
+from failsafe.model.rotation import tilt_deg
 from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotError, ArduPilotSitl, find_arducopter
 from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
 from sitl.harness.metrics import judge_landing, touchdown_figures
@@ -147,12 +148,14 @@ def _sim_at(rows: list, mono_ns: int) -> float | None:
     return t
 
 
-def _on_the_ground_repaired(sitl: ArduPilotSitl, gcs: Gcs) -> None:
-    """Before a flight: every motor at its file's thrust and ArduCopter disarmed."""
+def _on_the_ground_repaired(sitl: ArduPilotSitl, gcs: Gcs, *, wait: bool = True) -> None:
+    """Every motor at its file's thrust and ArduCopter disarmed: before a flight (``wait``: until it says so), and
+    after one (not waiting: a flight's own error is what it raises)."""
     sitl.control.repair_motors()
     if gcs.armed():
         gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
-        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
+        if wait:
+            gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before the flight")
 
 
 def _hover_monitored(sitl: ArduPilotSitl, gcs: Gcs, daemon: Daemon, alt_m: float, hover_s: float) -> tuple[float, int]:
@@ -242,10 +245,7 @@ def fly_failure(
             )
             # what ArduPilot does with the vehicle then (its mode is still GUIDED; one rotor is dead)
             after = sim_wait(sitl, 8.0)
-            tilts = [
-                math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2)))))
-                for q in (r["quat_wxyz"] for r in after)
-            ]
+            tilts = [tilt_deg(r["quat_wxyz"]) for r in after]
             out["after_kill_max_tilt_deg"] = max(tilts)
             out["after_kill_min_height_m"] = min(home_down - r["pos_ned_m"][2] for r in after)
             out["after_kill_max_yaw_rate_rad_s"] = max(abs(r["omega_frd_rad_s"][2]) for r in after)
@@ -290,11 +290,9 @@ def fly_failure(
         return out
     finally:
         daemon.stop()
-        sitl.control.repair_motors()
         if via == "param":
             gcs.set_param("SIM_ENGINE_FAIL", 0)
-        if gcs.armed():
-            gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+        _on_the_ground_repaired(sitl, gcs, wait=False)
 
 
 def fly_degraded(sitl: ArduPilotSitl, gcs: Gcs, motor: int, thrust_scale: float = 0.8, *, alt_m: float = 5.0,
@@ -317,9 +315,7 @@ def fly_degraded(sitl: ArduPilotSitl, gcs: Gcs, motor: int, thrust_scale: float 
         rows = sim_wait(sitl, watch_s)
         heights = [home_down - r["pos_ned_m"][2] for r in rows]
         out["height_min_m"], out["height_max_m"] = min(heights), max(heights)
-        out["tilt_max_deg"] = max(
-            math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2))))) for q in (r["quat_wxyz"] for r in rows)
-        )
+        out["tilt_max_deg"] = max(tilt_deg(r["quat_wxyz"]) for r in rows)
         events = list(daemon.events)
         weak = [e for _, e in events if e.get("event") == "motor_degraded"]
         out["motor_degraded"] = [{"motor": e.get("motor"), "lost": e.get("lost_thrust_fraction"), "time_s": e.get("time_s")}
@@ -340,9 +336,7 @@ def fly_degraded(sitl: ArduPilotSitl, gcs: Gcs, motor: int, thrust_scale: float 
         return out
     finally:
         daemon.stop()
-        sitl.control.repair_motors()
-        if gcs.armed():
-            gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+        _on_the_ground_repaired(sitl, gcs, wait=False)
 
 
 # ---- command line --------------------------------------------------------------------------
