@@ -469,72 +469,15 @@ def tilted(t, tilt_deg):
 
 def fly_birotor_in_physics(first, second=None, *, second_at_s=0.5, report_after_s=0.0, seconds=1.0, settings=SETTINGS,
                            vehicle_outputs=True):  # fmt: skip
-    """The machine flying our physics (sitl/model/physics.py, paper_x) from a 5 m hover: motor ``first`` loses its
-    propeller and is reported at once; ``second`` (if any) loses its propeller ``second_at_s`` later and is reported
-    by its ESC ``report_after_s`` after that (None: never reported).  Each command acts when the machine says it will
-    (effect_time_s); the IMU (gyro, mean specific force) closes each 10 ms sample.  ``vehicle_outputs`` False: the
-    machine never heard the quad's own outputs (the rotors' speeds at the engagement unknown).  Returns the machine,
-    the actions after the engagement, each with the vehicle time it came at, and the pair monitor's highest CUSUM
-    of evidence (s) after each IMU sample."""
-    from collections import deque
+    """sitl/harness/core_flight.py's flight of a machine on paper_x, each ESC report through the real
+    FailureDetector: the machine, the actions after the engagement (with the s after it they came at), and the pair
+    monitor's highest CUSUM of evidence (s)."""
+    from sitl.harness.core_flight import fly_machine
 
-    from sitl.model.failures import PROPELLER_LOSS, apply_health
-    from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
-    from sitl.model.sensors import MeanAcceleration, specific_force_frd
-    from sitl.model.start import flying_state
-
-    wq, wmax = AIRFRAME.hover_motor_speed_quad_rad_s, AIRFRAME.motor_speed_max_rad_s
-    plant = Plant(AIRFRAME, flying_state((0.0, 0.0, -5.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), [wq] * 4))
-    t0, dt, sub = 10.0, 0.01, 10
-
-    def now_sample(t):
-        x = plant.x.tolist()
-        st = VehicleState(tuple(x[X_POS : X_POS + 3]), tuple(x[X_VEL : X_VEL + 3]), tuple(x[X_QUAT : X_QUAT + 4]),
-                          tuple(x[X_OMEGA : X_OMEGA + 3]))  # fmt: skip
-        return Sample(t, int(round(t * 1e6)), st)
-
-    def lose(motor):
-        kinds = [PROPELLER_LOSS if i + 1 in (first, motor) and i + 1 in lost else None for i in range(4)]
-        apply_health(plant, kinds)
-
-    m = FailsafeMachine(settings, AIRFRAME, GAINS)
-    m.on_status(True, False, 3, 2, 0.0)
-    if vehicle_outputs:
-        m.on_outputs(t0 - 0.5, [wq / wmax] * 4)  # the quad's own outputs: what the rotors have at the engagement
-    m.on_sample(now_sample(t0), 0.0)
-    lost = {first}
-    lose(first)
-    acts = m.on_detection(detection(first, t0), 0.0) + m.on_status(True, True, 6, None, 0.0)
-    log, pending, applied = [], deque(), [wq] * 4
-    accel = MeanAcceleration(plant.x[X_VEL : X_VEL + 3])
-    reported = False
-    peak = 0.0
-    for k in range(int(round(seconds / dt))):
-        t = t0 + k * dt
-        for a in acts:
-            log.append((round(t - t0, 3), a))
-            if isinstance(a, Override):
-                pending.append((m.effect_time_s(m.last_sample), [c * wmax for c in a.controls]))
-        if m.phase not in (Phase.ENGAGING, Phase.LANDING):
-            break
-        accel.start(plant.x[X_VEL : X_VEL + 3])
-        for j in range(sub):
-            while pending and pending[0][0] <= t + j * 0.001 + 1e-9:
-                applied = pending.popleft()[1]
-            plant.advance(applied, 1)
-        t1 = t + dt
-        if second is not None and second not in lost and t1 - t0 >= second_at_s:
-            lost.add(second)
-            lose(second)
-        x = plant.x
-        sf = specific_force_frd(x[X_QUAT : X_QUAT + 4], accel.end(x[X_VEL : X_VEL + 3], dt), AIRFRAME.gravity_m_s2)
-        acts = m.on_imu(t1, tuple(x[X_OMEGA : X_OMEGA + 3]), sf)
-        peak = max(peak, max(m.pair_monitor.cusum)) if m.pair_monitor is not None else peak
-        if second is not None and report_after_s is not None and not reported and t1 - t0 >= second_at_s + report_after_s:
-            reported = True
-            acts += m.on_detection(detection(second, t=t1), t1 - t0)
-        acts += m.on_sample(now_sample(t1), t1 - t0)
-    return m, log, peak
+    f = fly_machine(FailsafeMachine(settings, AIRFRAME, GAINS), first, second, second_at_s=second_at_s,
+                    report_after_s=report_after_s, seconds=seconds, vehicle_outputs=vehicle_outputs,
+                    report=lambda motor, t: detection(motor, t))  # fmt: skip
+    return f.machine, f.log, f.peak_pair_cusum_s
 
 
 NO_PREDICTION = dataclasses.replace(SETTINGS, control=dataclasses.replace(SETTINGS.control, predict_state=False))
