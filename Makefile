@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/vehicle.py
 	$(BIN)/python bench/daemon.py
 	$(BIN)/python bench/model_detector.py
+	$(BIN)/python bench/pair_monitor.py
 	$(BIN)/python bench/montecarlo.py
 
 .PHONY: demo-ardupilot

@@ -345,6 +345,19 @@ def test_bench_resilience_flies_one_lossy_landing_as_a_fresh_process(tmp_path):
     assert "second_failure_out_of_scope" not in names  # the model detector judges only the quad it models
 
 
+@pytest.mark.slow
+def test_bench_pair_monitor_runs_as_a_fresh_process():
+    """docs/results.md, "Benchmarks": `bench/pair_monitor.py` flies its 10 landings and prints both costs (the
+    figures are the benchmark's to print, not this test's to judge) and a pair monitor that stayed quiet."""
+    assert "bench/pair_monitor.py" in DOCS
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "pair_monitor.py")], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout[r.stdout.index("{") :])
+    assert out["on"]["samples"] == out["off"]["samples"] > 1000, out
+    assert out["pair_monitor_peak_cusum_s"] == 0.0, out
+
+
 def _daemon_starts_and_stops(argv, cwd, timeout=60):
     """`failsafe run ...` as its own process: it logs `started`, then SIGTERM stops it with exit 0."""
     p = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)

@@ -125,7 +125,9 @@ def test_sitl_soak_reports_rates_near_misses_roc_and_plots_as_a_fresh_process(tm
     assert json.loads(one.stdout.splitlines()[0])["index"] == 2 and len(one.stdout.splitlines()) == 5
     for flags, match in ((["--hours", "0", "--report", str(report)], "--hours: hours = 0.0 is out of range"),
                          (["--hours", "1"], "--report: report = None is missing"),
-                         (["--replay", "-1"], "--replay: replay = -1 is out of range")):  # fmt: skip
+                         (["--replay", "-1"], "--replay: replay = -1 is out of range"),
+                         (["--campaign", str(tmp_path / "nope.toml"), "--hours", "1", "--report", str(report)],
+                          "nope.toml' does not exist (allowed: an existing TOML file)")):  # fmt: skip
         bad = subprocess.run([*cmd, *flags], capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and match in bad.stderr, bad.stderr
 
