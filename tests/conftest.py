@@ -74,25 +74,15 @@ def pytest_configure(config):
 @pytest.fixture(autouse=True)
 def _exclusive_or_shared(request, tmp_path_factory):
     """Under xdist every test holds a shared lock on one file for its run, an ``exclusive`` test an exclusive one
-    (a readers-writer lock across the worker processes); without xdist nothing is locked.  A turnstile gives the
-    exclusive test the lock next: it holds the gate while it waits, and no shared test starts past the gate, so it
-    waits for the tests already running only (flock alone let the other workers' back-to-back tests keep a
-    shared lock for 95 s while its worker sat idle, in a CI run of 8ca7b78)."""
+    (a readers-writer lock across the worker processes); without xdist nothing is locked."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         yield
         return
     import fcntl
 
-    base = tmp_path_factory.getbasetemp().parent  # the workers' basetemps share this parent
-    with open(base / "exclusive.lock", "a") as fh, open(base / "exclusive.gate", "a") as gate:
-        if request.node.get_closest_marker("exclusive"):
-            fcntl.flock(gate, fcntl.LOCK_EX)
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            fcntl.flock(gate, fcntl.LOCK_UN)
-        else:
-            fcntl.flock(gate, fcntl.LOCK_SH)
-            fcntl.flock(gate, fcntl.LOCK_UN)
-            fcntl.flock(fh, fcntl.LOCK_SH)
+    path = tmp_path_factory.getbasetemp().parent / "exclusive.lock"  # the workers' basetemps share this parent
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX if request.node.get_closest_marker("exclusive") else fcntl.LOCK_SH)
         try:
             yield
         finally:
