@@ -189,3 +189,34 @@ def test_the_fused_detector_hands_on_the_weak_motor_report_once_and_its_gcs_text
     e = ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)
     assert e.gcs_text() == (ev.SEVERITY_WARNING, "Failsafe: motor 3 weak, 20 % thrust short")
     assert FusedDetector(FailureDetector(SETTINGS.detection, FRAMES["paper_x"].motor_speed_max_rad_s), None).take_degraded() == []
+
+
+@pytest.mark.parametrize("judge", [True, False])
+def test_the_peak_cusum_is_the_highest_judged_and_taking_it_starts_again(judge):
+    """The flight's margin the daemon logs (``detector_peak``): the highest CUSUM of the judged samples, its motor
+    and the judged seconds; nothing of the samples below detection.model.min_height_m (``judge`` False)."""
+    af = FRAMES["paper_x"]
+    model = ModelDetector(MODEL, af)
+    fused = FusedDetector(FailureDetector(SETTINGS.detection, af.motor_speed_max_rad_s), model)
+    wq = af.hover_motor_speed_quad_rad_s / af.motor_speed_max_rad_s
+    fused.on_outputs(ActuatorOutputs(0.0, (wq,) * 4))
+    seen, lost = [], []
+    orig = model.on_imu
+
+    def spy(*a):
+        out = orig(*a)
+        if model.state.judged:
+            seen.append((max(model.state.cusum_s), model.state.time_s))
+            lost.append(max(model.state.lost_fraction))
+        return out
+
+    model.on_imu = spy
+    _motor2_lost_imu(fused, af, wq, judge=judge)
+    p = fused.take_peak()
+    if judge:
+        assert p.motor == 2 and (p.cusum_s, p.time_s) == max(seen) and p.cusum_s > MODEL.cusum_threshold_s
+        assert p.judged_s == pytest.approx(0.01 * (len(seen) - 1))  # the intervals between the judged samples
+        assert p.lost_fraction == max(lost) > MODEL.cusum_drift  # motor 2's whole thrust, sample by sample
+    else:
+        assert (p.cusum_s, p.motor, p.judged_s) == (0.0, 0, 0.0)
+    assert fused.take_peak() == type(p)()

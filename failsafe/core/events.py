@@ -301,6 +301,23 @@ class MotorDegraded(Event):
 
 
 @dataclass(frozen=True)
+class DetectorPeak(Event):
+    """A flight's margin to a false alarm: the model detector's highest CUSUM while it judged, against its
+    threshold (detection.model.cusum_threshold_s); logged when the vehicle disarms and when the daemon stops."""
+
+    name: ClassVar[str] = "detector_peak"
+    peak_cusum_s: float
+    threshold_s: float
+    fraction_of_threshold: float
+    motor: int  # the motor whose CUSUM peaked (0: none rose above zero)
+    peak_time_s: float  # vehicle clock
+    judged_s: float  # seconds of IMU samples judged (in the air, above detection.model.min_height_m)
+    peak_lost_fraction: float  # the highest one-sample lost thrust (of a motor's own); the CUSUM grows above the drift
+    drift: float  # detection.model.cusum_drift
+    why: str  # "disarmed" or "stopped"
+
+
+@dataclass(frozen=True)
 class OtherDdsPublisher(Event):
     """Another writer on a DDS topic the daemon commands PX4 on: PX4 takes every publisher's samples, so the
     vehicle may get motor commands or offboard heartbeats that are not ours."""

@@ -27,6 +27,7 @@ failsafe/data/failsafe.toml ``[detection.model]``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -110,6 +111,18 @@ class ModelDetectorState:
     cusum_s: tuple = (0.0, 0.0, 0.0, 0.0)
     best_motor: int = 0
     judged: bool = False
+
+
+@dataclass(frozen=True)
+class Peak:
+    """The highest CUSUM judged since the last :meth:`FusedDetector.take_peak`: a flight's margin to the
+    threshold (the soak's and the real-firmware flights' statistic)."""
+
+    cusum_s: float = 0.0
+    motor: int = 0  # 0: no CUSUM rose above zero
+    time_s: float = 0.0  # vehicle clock of the peak
+    judged_s: float = 0.0  # seconds of samples the detector judged (in the air, above detection.model.min_height_m)
+    lost_fraction: float = 0.0  # highest one-sample lost thrust of a motor (of its own); the CUSUM adds beyond the drift
 
 
 class ModelDetector:
@@ -330,6 +343,8 @@ class FusedDetector:
     model: ModelDetector | None
     log: list = field(default_factory=list)
     acted: set = field(default_factory=set)
+    peak: Peak = field(default_factory=Peak)
+    _peak_last_s: float | None = None  # the last judged sample's time (the judged seconds count from it)
 
     def reset(self) -> None:
         self.esc.reset()
@@ -366,8 +381,31 @@ class FusedDetector:
         found = self.model.on_imu(time_s, gyro_frd_rad_s, specific_force_frd_m_s2)
         if not judge:
             self.model.clear_evidence()
+            self._peak_last_s = None
             return []
+        self._note_peak(time_s)
         return self._take(found)
+
+    def _note_peak(self, time_s: float) -> None:
+        st = self.model.state
+        if st.time_s != time_s or not st.judged:
+            self._peak_last_s = None
+            return
+        p = self.peak
+        gap = 0.0 if self._peak_last_s is None else time_s - self._peak_last_s
+        judged_s = p.judged_s + (gap if 0.0 < gap <= self.model.s.max_sample_gap_s else 0.0)
+        self._peak_last_s = time_s
+        lost = max(p.lost_fraction, max(st.lost_fraction))
+        i = max(range(4), key=lambda k: st.cusum_s[k])
+        if st.cusum_s[i] > p.cusum_s:
+            self.peak = Peak(st.cusum_s[i], i + 1, time_s, judged_s, lost)
+        else:
+            self.peak = dataclasses.replace(p, judged_s=judged_s, lost_fraction=lost)
+
+    def take_peak(self) -> Peak:
+        """The highest CUSUM judged since the last call, and the judged seconds; counting starts again."""
+        out, self.peak, self._peak_last_s = self.peak, Peak(), None
+        return out
 
     def on_esc_info(self, m) -> list[Detection]:
         return self._take(self.esc.on_esc_info(m))

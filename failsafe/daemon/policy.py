@@ -381,6 +381,7 @@ class DaemonCore:
         self._begin()
         self._stop_fast_path("daemon stopping")
         self._act(self.machine.shutdown(reason), now_s)
+        self._report_peak("stopped", now_s)
         counters = {**self.counters, **getattr(self.adapter, "counters", {})}
         self._log("stopped", counters=counters, dropped=dict(self.assembler.dropped))
         return self._end()
@@ -480,9 +481,12 @@ class DaemonCore:
                 self.counters["outputs_out_of_scale"] += 1
             m.on_outputs(obj.time_s, obj.fractions)  # the state prediction's history before engagement
         elif isinstance(obj, Status):
+            was_armed = self.seen_status and self.status.armed
             self.status = obj
             self.seen_status = True
             self._act(m.on_status(obj.armed, obj.companion, obj.mode, None, now_s), now_s)
+            if was_armed and not obj.armed:
+                self._report_peak("disarmed", now_s)
         elif isinstance(obj, Landed):
             # only the landed state: arming and the mode come from HEARTBEATs (and ACKs), never from
             # what the machine last knew (that may be its initial 'disarmed' when reordered HEARTBEATs were dropped)
@@ -516,6 +520,18 @@ class DaemonCore:
             self._on_detection(det, now_s)
         for d in self.detector.take_degraded():  # a warning: the autopilot still flies it as a quad
             self._act([ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)], now_s)
+
+    def _report_peak(self, why: str, now_s: float) -> None:
+        """The model detector's highest CUSUM since the last report (a flight's margin to a false alarm)."""
+        if self.detector.model is None:
+            return
+        p = self.detector.take_peak()
+        if p.judged_s <= 0.0:
+            return
+        md = self.s.detection.model
+        thr = md.cusum_threshold_s
+        self._act([ev.DetectorPeak(round(p.cusum_s, 6), thr, round(p.cusum_s / thr, 4), p.motor, round(p.time_s, 3),
+                                   round(p.judged_s, 2), round(p.lost_fraction, 4), md.cusum_drift, why)], now_s)  # fmt: skip
 
     def _pair_complete(self) -> bool:
         """Real time: attitude and position of the same instant are both in, so the sample is
