@@ -10,9 +10,11 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import time
+from contextlib import aclosing
 from datetime import datetime
 
 import pytest
@@ -24,6 +26,7 @@ from sitl.harness.processes import Processes
 from sitl.harness.scenario import load_scenario
 
 from .conftest import SITL_DATA
+from .daemon_proc import ENGAGED
 
 SCEN = SITL_DATA / "scenarios"
 pytestmark = pytest.mark.slow
@@ -209,6 +212,77 @@ def test_no_false_alarm_in_ten_minutes_of_hover_and_aggressive_flight(tmp_path):
     assert not any(n in ("detected", "engaging", "first_override") for n in names), [
         e for e in tail.events if e["event"] == "detected"
     ]
+
+
+async def _hover_then_chip(url: str, proc: subprocess.Popen, motor: int, scale: float, texts: list) -> None:
+    """Take off to 5 m, chip ``motor``'s propeller (SIM_MOTn_THRUST ``scale``) as it arrives (in lockstep a wall-clock
+    wait could outlast the run) and hover on until the SITL stops; the GCS's STATUSTEXTs go to ``texts``."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    quiet_mavsdk()
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as drone:
+        await drone.add_any_connection(url)
+        system = await drone.first_autopilot(timeout_s=30)
+        action, tel, param = ActionAsync(system), TelemetryAsync(system), ParamAsync(system)
+
+        async def listen():
+            async with aclosing(tel.subscribe_status_text()) as g:
+                async for t in g:
+                    texts.append(t.text)
+
+        listener = asyncio.ensure_future(listen())
+        while not await tel.health_all_ok():
+            await asyncio.sleep(0.05)
+        await action.set_takeoff_altitude(5.0)
+        await action.arm()
+        await action.takeoff()
+        async with aclosing(tel.subscribe_position()) as g:
+            async for pos in g:
+                if pos.relative_altitude_m > 4.8:
+                    break
+        await param.set_param_float(f"SIM_MOT{motor}_THRUST", scale)
+        while proc.poll() is None:
+            await asyncio.sleep(0.1)
+        listener.cancel()
+
+
+def test_a_chipped_propeller_in_loopback_is_reported_weak_and_never_engaged(tmp_path):
+    """Degraded is not failed (issue 20): the in-repo SITL's motor 2 loses 20 % of its thrust in a 5 m hover
+    (SIM_MOT2_THRUST 0.8, the ESC reports nothing); the vehicle's autopilot holds it as a quad; the daemon warns the
+    GCS with the estimated loss and never engages."""
+    sc = scenario("hover_failure_x")
+    ports = Ports.fresh()
+    procs = Processes()
+    texts: list[str] = []
+    try:
+        s_cfg = sitl_config(sc, ports, tmp_path)
+        f_cfg = failsafe_config(sc, ports, tmp_path, lockstep=True)
+        sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--lockstep", "--duration", "40",
+                                    "--report", str(tmp_path / "sitl.json")], tmp_path / "sitl.log")  # fmt: skip
+        procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
+                                 "--tlog", str(tmp_path / "f.tlog")], tmp_path / "f.jsonl")  # fmt: skip
+        asyncio.run(_hover_then_chip(f"udpin://127.0.0.1:{ports.gcs_client}", sitl, 2, 0.8, texts))
+        sitl.wait(60)
+        procs.stop("failsafe")
+    finally:
+        procs.close()
+    rep = json.loads((tmp_path / "sitl.json").read_text())
+    assert rep["sim_time_s"] >= 39.0 and rep["outcome"] == "in_air", rep["outcome"]
+    chipped = re.search(r"t=([\d.]+) Motor 2: thrust x0.8 \(SIM_MOT2_THRUST\)", (tmp_path / "sitl.log").read_text())
+    assert chipped, "the SITL never logged the chipped propeller"
+    tail = EventTail(tmp_path / "f.jsonl")
+    tail.poll()
+    names = [e["event"] for e in tail.events]
+    assert not any(n in ENGAGED for n in names), [e for e in tail.events if e["event"] in ENGAGED]
+    (weak,) = [e for e in tail.events if e["event"] == "motor_degraded"]
+    assert weak["motor"] == 2 and 0.12 <= weak["lost_thrust_fraction"] <= 0.28, weak
+    assert 0.0 < weak["time_s"] - float(chipped.group(1)) < 5.0, (weak, chipped.group(0))  # measured: 2.3 s, 0.198
+    assert any("Failsafe: motor 2 weak" in t for t in texts), texts
+    (peak,) = [e for e in tail.events if e["event"] == "detector_peak"]  # at the daemon's stop: the margin it kept
+    assert peak["fraction_of_threshold"] < 1.0 and peak["judged_s"] > 20.0, peak
 
 
 def test_sigterm_mid_landing_lands_first_then_exits_0(tmp_path):

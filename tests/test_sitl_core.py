@@ -11,7 +11,7 @@ from failsafe.model.rotation import quat_to_rotmat, tilt_deg
 from failsafe.model.specs import ConfigError
 from failsafe.model.units import RAD_S_TO_RPM
 from sitl.model.config import EstimatorConfig, StartConfig, load_sitl_config, load_start, with_param
-from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, State, derivative
+from sitl.model.physics import H_SCALE, X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Environment, State, derivative
 from sitl.vehicle.autopilot import Allocator
 from sitl.vehicle.core import Vehicle
 
@@ -315,6 +315,24 @@ def test_gusts_have_the_configured_spread(base_cfg):
         v.step()
         g.append(v.wind.gust_ned_m_s.copy())
     assert np.std(g) == pytest.approx(2.0, rel=0.2)
+
+
+def test_a_chipped_propeller_scales_its_thrust_the_quad_holds_and_the_esc_flags_nothing(base_cfg):
+    """SIM_MOT2_THRUST 0.8: motor 2 gives 80 % of its thrust and drag torque (and draws 80 % of its shaft power); the
+    healthy-quad autopilot spins it faster and holds the hover; the ESC telemetry reports nothing wrong."""
+    v = Vehicle(hovering(quiet(base_cfg)))
+    run(v, 2.0)
+    w_before, current_before = float(v.x[X_MOTOR + 1]), v.esc_current_a[1]
+    assert v.set_param("SIM_MOT2_THRUST", 0.8).ok
+    assert v.plant.health[1, H_SCALE] == pytest.approx(0.8) and v.thrust_scales() == (1.0, 0.8, 1.0, 1.0)
+    run(v, 6.0)
+    w_after = float(v.x[X_MOTOR + 1])
+    assert w_after == pytest.approx(w_before / math.sqrt(0.8), rel=0.05)  # the same thrust needs 1/sqrt(0.8) the speed
+    assert abs(altitude(v) - 10.0) < 0.15 and not v.touchdowns  # the integral is still taking up the loss
+    assert v.esc_online == 0b1111 and v.esc_failure_flags == [0, 0, 0, 0]
+    assert v.esc_current_a[1] > current_before  # 0.8 of the shaft power at a higher speed: more than before
+    assert v.set_param("SIM_MOT2_THRUST", 0.0).code == "denied" and v.thrust_scales()[1] == 0.8
+    assert v.set_param("SIM_MOT2_THRUST", 1.0).ok and v.plant.health[1, H_SCALE] == 1.0
 
 
 def test_params(base_cfg):

@@ -144,15 +144,15 @@ def test_parameter_protocol(ground_sitl):
     gcs.send(drain=True, msg=d.MAVLink_param_request_list_message(1, 1))
     values = {}
     end = time.monotonic() + 2.0
-    while len(values) < 6 and time.monotonic() < end:
+    while len(values) < 10 and time.monotonic() < end:
         for m in gcs.recv(0.2):
             if m.get_type() == "PARAM_VALUE":
                 values[m.param_id] = (param_value(m), m.param_count)
     assert {k: v[0] for k, v in values.items()} == pytest.approx(
         {"SYS_FAILURE_EN": 0, "MIS_TAKEOFF_ALT": 2.5, "COM_OF_LOSS_T": 1.0, "MPC_TKO_SPEED": 1.5, "MPC_LAND_SPEED": 0.7,
-         "COM_DISARM_LAND": 2.0}
+         "COM_DISARM_LAND": 2.0, **{f"SIM_MOT{n}_THRUST": 1.0 for n in range(1, 5)}}
     )  # fmt: skip
-    assert {v[1] for v in values.values()} == {6}
+    assert {v[1] for v in values.values()} == {10}
     gcs.send(drain=True, msg=d.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 4.0, d.MAV_PARAM_TYPE_REAL32))
     assert gcs.wait("PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value == 4.0
     seen = []

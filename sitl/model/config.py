@@ -94,6 +94,12 @@ class ParamsConfig:
     MPC_TKO_SPEED: float = spec(ge=0.2, le=5.0, unit="m/s")
     MPC_LAND_SPEED: float = spec(ge=0.2, le=3.0, unit="m/s")
     COM_DISARM_LAND: float = spec(ge=-1.0, le=20.0, unit="s", default=2.0)
+    # a chipped propeller or a weak motor: motor N's thrust and drag torque times this (SITL only, as ArduPilot
+    # SITL's SIM_ENGINE_MUL); the autopilot and its ESC telemetry know nothing of it
+    SIM_MOT1_THRUST: float = spec(ge=0.05, le=1.0, default=1.0)
+    SIM_MOT2_THRUST: float = spec(ge=0.05, le=1.0, default=1.0)
+    SIM_MOT3_THRUST: float = spec(ge=0.05, le=1.0, default=1.0)
+    SIM_MOT4_THRUST: float = spec(ge=0.05, le=1.0, default=1.0)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from failsafe.model.units import RAD_S_TO_RPM
 from sitl.model import geodesy
 from sitl.model.config import SitlConfig
 from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, apply_health, motor_speed_commands
-from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
+from sitl.model.physics import H_SCALE, X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
 from sitl.model.start import flying_state, rest_down_m, resting_state
 from sitl.model.touchdown import (
@@ -60,6 +60,10 @@ PARAM_SPECS = {
     "MPC_TKO_SPEED": ("float", 0.2, 5.0, "m/s", "takeoff climb speed"),
     "MPC_LAND_SPEED": ("float", 0.2, 3.0, "m/s", "landing descent speed"),
     "COM_DISARM_LAND": ("float", -1.0, 20.0, "s", "auto-disarm this long after a landing; <= 0 off"),
+    **{
+        f"SIM_MOT{n}_THRUST": ("float", 0.05, 1.0, "", f"motor {n}'s thrust and drag torque scale; SITL only")
+        for n in range(1, 5)
+    },
 }
 PARAM_NAMES = tuple(PARAM_SPECS)
 
@@ -504,8 +508,13 @@ class Vehicle:
 
     # ---- motors, ESCs and failures ----------------------------------------------------------
 
+    def thrust_scales(self) -> tuple[float, ...]:
+        """SIM_MOTn_THRUST: each motor's thrust and drag torque scale (1: as the airframe file says)."""
+        return tuple(float(self.params[f"SIM_MOT{n}_THRUST"]) for n in range(1, 5))
+
     def _apply_health(self) -> None:
         apply_health(self.plant, self.failed, self.cfg.esc.unloaded_speed_ratio)
+        self.plant.health[:, H_SCALE] *= self.thrust_scales()
 
     def _update_esc(self) -> None:
         """The ESCs' true state now, then what their telemetry reports (telemetry_latency_s old)."""
@@ -523,7 +532,7 @@ class Vehicle:
                 continue
             self._esc_rpm_true[i] = w * RAD_S_TO_RPM
             online |= 1 << i
-            scale = 0.0 if f == PROPELLER_LOSS else 1.0
+            scale = 0.0 if f == PROPELLER_LOSS else float(self.params[f"SIM_MOT{i + 1}_THRUST"])
             shaft_w = scale * kq * w**3
             self._esc_current_true[i] = e.idle_current_a + shaft_w / (e.battery_voltage_v * e.efficiency)
         for i in range(4):
@@ -690,6 +699,9 @@ class Vehicle:
         if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
             return Result(DENIED, f"Parameter {name} = {value!r} out of range (allowed: {lo:g}..{hi:g} {unit})".rstrip())
         self.params[name] = int(value) if kind == "int" else float(value)
+        if name.startswith("SIM_MOT"):
+            self._apply_health()
+            self._event("info", f"Motor {name[7]}: thrust x{float(value):g} ({name})", statustext=False)
         return Result(ACCEPTED, f"{name} = {self.params[name]}")
 
     # ---- report -------------------------------------------------------------------------------
