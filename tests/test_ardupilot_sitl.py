@@ -360,3 +360,99 @@ def test_script_stops_the_motors_when_disarmed_mid_stream(armed_on_ground):
     assert not late["found"], "the companion's command was applied after the disarm"
     gcs.wait_text(r"BRF: disarmed: motors stopped", 3.0, since=t_disarm * 1e-9)
     RESULTS["script_disarm_to_pwm_min_ms"] = (stopped["mono_ns"] - t_disarm) * 1e-6
+
+
+SIGNING_KEY = bytes(range(1, 33))  # the test's own 32-byte secret
+WRONG_KEY = bytes(range(101, 133))
+
+
+def _signing_timestamp(gcs) -> int:
+    """MAVLink 2 signing's clock: 10 us units since 2015-01-01 (mavlink's signing spec), by the vehicle's clock
+    (SYSTEM_TIME: SITL's GPS time runs with the sim, ahead of the wall after the speedup-4 flight; ArduPilot refuses
+    a new stream more than 60 s behind its own).  Every setup_signing below names link 0: without it pymavlink takes
+    a new link id each time, and each is a new stream to ArduPilot."""
+    m = gcs.message("SYSTEM_TIME")
+    unix_s = time.time()
+    if m is not None and m.time_unix_usec:
+        unix_s = max(unix_s, m.time_unix_usec * 1e-6 + (time.time() - m._timestamp))
+    return int((unix_s - 1420070400) * 100_000)
+
+
+def test_a_signed_link_applies_only_the_companions_correctly_signed_commands(armed_on_ground):
+    """Signed MAVLink on the Lua path (issue 20): with a key set (SETUP_SIGNING from the GCS on SERIAL0, disarmed),
+    ArduPilot's MAVLink layer drops the companion port's unsigned commands and those signed with another key before
+    the script sees them; the companion's correctly signed stream reaches the motors; one correctly signed but from
+    another system id is the script's to refuse; 20,000 fuzzed commands (unsigned, wrongly signed, and signed from
+    other system ids) leave every output at ArduPilot's armed idle.  Signing is turned off again at the end (an
+    all-zero key), as ArduPilot documents."""
+    import random
+
+    sitl, gcs, comp = armed_on_ground
+    mav = comp.conn.mav
+    if gcs.armed():  # ArduPilot takes a key only while disarmed
+        gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+        gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed for SETUP_SIGNING")
+    gcs.send("setup_signing_send", 1, 0, list(SIGNING_KEY), _signing_timestamp(gcs))
+    try:
+        time.sleep(0.5)
+        gcs.set_mode("GUIDED")
+        gcs.arm()
+        sim_wait(sitl, 0.5)
+        n_texts = len(gcs.texts)
+        cmd = (0.21, 0.25, 0.29, 0.33)
+        t0, _ = comp.stream(cmd, 0.5)  # unsigned
+        comp.conn.setup_signing(WRONG_KEY, sign_outgoing=True, initial_timestamp=_signing_timestamp(gcs), link_id=0)
+        comp.stream(cmd, 0.5)  # signed, with another key
+        assert not sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t0, "pwm_us": pwm_of(cmd), "tolerance_us": 1})[
+            "found"
+        ], "an unsigned or wrongly signed command reached the motors"
+        assert not any("BRF:" in t and ("engaged" in t or "ignored" in t) for _, t in gcs.texts[n_texts:]), gcs.texts[-5:]
+        # signed with the vehicle's key, from another system: ArduPilot passes it, the script refuses it
+        comp.conn.setup_signing(SIGNING_KEY, sign_outgoing=True, initial_timestamp=_signing_timestamp(gcs), link_id=0)
+        t1, _ = comp.stream(cmd, 0.5, sysid=2)
+        assert not sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t1, "pwm_us": pwm_of(cmd), "tolerance_us": 1})[
+            "found"
+        ]
+        said = gcs.wait_text(r"BRF: ignored \d+.*from 2/191", 6.0, since=t1 * 1e-9)
+        # the companion, correctly signed: applied.  Before the fuzz: ArduPilot's MAVLink keeps 16 signing streams
+        # (system, component, link) and refuses a new one when they are full, so the fuzz's correctly signed frames
+        # from other ids would lock out a companion first heard after them (measured); on a vehicle the companion
+        # streams from the boot
+        comp.conn.setup_signing(SIGNING_KEY, sign_outgoing=True, initial_timestamp=_signing_timestamp(gcs), link_id=0)
+        t_ok, _ = comp.stream(cmd, 0.3)
+        hit = sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t_ok, "pwm_us": pwm_of(cmd), "tolerance_us": 1})
+        assert hit["found"], "the companion's signed command never reached the motors"
+        gcs.wait_text(r"BRF: released", 5.0, since=t_ok * 1e-9)
+        # the fuzz: every third unsigned, every third signed with the wrong key, every third signed right from others
+        rng = random.Random(21)
+        t2 = time.monotonic_ns()
+        for k in range(20_000):
+            which = k % 3
+            comp.conn.setup_signing([WRONG_KEY, WRONG_KEY, SIGNING_KEY][which], sign_outgoing=which != 0,
+                                    initial_timestamp=_signing_timestamp(gcs), link_id=0)  # fmt: skip
+            sysid = COMPANION[0] if which != 2 else rng.randrange(2, 256)
+            mav.srcSystem, mav.srcComponent = sysid, COMPANION[1] if which != 2 else rng.randrange(0, 256)
+            c = [rng.random() for _ in range(8)]
+            mav.set_actuator_control_target_send(0, 0, 1, 1, c)
+            if k % 500 == 499:
+                time.sleep(0.02)
+        t3 = time.monotonic_ns()
+        mav.srcSystem, mav.srcComponent = COMPANION
+        rows = _servo_rows(sitl, t2)
+        assert rows and rows[-1][0] >= t3 - 200_000_000, "the physics saw no frames through the fuzz"
+        assert not [r for r in rows if any(p >= 1200 for p in r[3])], "a fuzzed command reached the motors"
+        # the companion, correctly signed, after the fuzz: applied as before
+        comp.conn.setup_signing(SIGNING_KEY, sign_outgoing=True, initial_timestamp=_signing_timestamp(gcs), link_id=0)
+        t4, _ = comp.stream(cmd, 0.5)
+        hit = sitl.backend_request({"cmd": "servo_match", "since_mono_ns": t4, "pwm_us": pwm_of(cmd), "tolerance_us": 1})
+        assert hit["found"], "the companion's signed command never reached the motors after the fuzz"
+        gcs.wait_text(r"BRF: engaged by 1/191", 3.0, since=t4 * 1e-9)
+        gcs.wait_text(r"BRF: released", 5.0, since=t4 * 1e-9)
+        RESULTS["signed_fuzz_commands"] = 20_000
+        RESULTS["signed_foreign_text"] = said
+    finally:
+        if gcs.armed():
+            gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+            gcs.wait(lambda: not gcs.armed(), 10.0, "disarmed before signing is turned off")
+        gcs.send("setup_signing_send", 1, 0, [0] * 32, 0)  # an all-zero key and timestamp: signing off
+        comp.conn.mav.signing.sign_outgoing = False
