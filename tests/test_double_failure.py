@@ -5,6 +5,7 @@ failure.  Every ordered pair is checked on the daemon's core in tests/test_daemo
 import dataclasses
 
 import pytest
+from numpy.testing import assert_allclose
 
 from failsafe.daemon.tlog import read_tlog
 from sitl.harness.loopback import LoopbackError, check_honoured, run_loopback
@@ -73,3 +74,40 @@ def test_an_adjacent_pair_lost_is_said_at_once_and_handed_back(tmp_path, first, 
     texts = _gcs_texts(tmp_path)
     assert any("failed too: cannot be flown" in t for t in texts), texts
     assert any(t.startswith("Failsafe aborted: motors") for t in texts), texts
+
+
+# ---- offline (sitl/harness/offline.py): the same physics, no processes ---------------------------------------
+def _offline(first: int, second: int | None, at_s: float = 0.0, name: str = "hover_failure_x"):
+    from sitl.harness.offline import run_offline
+
+    sc = load_scenario(SITL_DATA / "scenarios" / f"{name}.toml")
+    start = dataclasses.replace(sc.start, second_failed_motor=second, second_failure_at_s=at_s)
+    return run_offline(dataclasses.replace(sc, failed_motor=first, start=start))[0]
+
+
+@pytest.mark.parametrize("name", ["hover_failure_x", "hover_failure"])
+@pytest.mark.parametrize("first", [1, 2, 3, 4])
+def test_the_opposite_pair_lost_lands_offline_together_or_one_after_the_other(name, first):
+    """Every opposite pair, offline on both frames: lost together (the 20 ms reaction flown with both dead) or the
+    opposite 0.5 s later (the birotor has it stopped already: the flight is the single failure's)."""
+    from failsafe.model.airframe import load_airframe
+
+    sc = load_scenario(SITL_DATA / "scenarios" / f"{name}.toml")
+    second = load_airframe(sc.path(sc.airframe)).opposite(first)
+    single = _offline(first, None, name=name)
+    together = _offline(first, second, 0.0, name=name)
+    later = _offline(first, second, 0.5, name=name)
+    for r in (single, together, later):
+        assert r["outcome"] == "landed" and r["touchdown_speed_m_s"] <= 0.5 and r["touchdown_position_error_m"] <= 0.5, r
+    # its rotor is near rest by then (commanded 0 from the engagement, 20 ms in): a few 1e-9 of it left
+    assert_allclose([later["touchdown_speed_m_s"], later["max_altitude_loss_m"]],
+                    [single["touchdown_speed_m_s"], single["max_altitude_loss_m"]], rtol=1e-6)  # fmt: skip
+    # lost together, the pair's torques cancel during the reaction: a smaller transient than the single failure's
+    assert together["max_altitude_loss_m"] <= single["max_altitude_loss_m"]
+
+
+def test_offline_a_second_failure_on_the_flying_pair_is_refused_by_name():
+    from failsafe.model.specs import ConfigError
+
+    with pytest.raises(ConfigError, match=r"start\.second_failed_motor.*3.*allowed: 2 offline \(motor 1's opposite\)"):
+        _offline(1, 3)

@@ -23,11 +23,12 @@ from failsafe.model.airframe import Airframe
 from failsafe.model.record import FlightRecord
 from failsafe.model.resources import data_file
 from failsafe.model.rotation import tilt_deg
+from failsafe.model.specs import ConfigError
 from sitl.harness.metrics import tracking_metrics
 from sitl.harness.scenario import Scenario
 from sitl.model.config import load_sitl_config
-from sitl.model.failures import UNDRIVEN, apply_health
-from sitl.model.physics import X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
+from sitl.model.failures import MOTOR_OFF, UNDRIVEN, apply_health
+from sitl.model.physics import H_LIMIT, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import WhiteNoise
 from sitl.model.start import flying_state
 from sitl.model.touchdown import Ground, Touchdown
@@ -105,6 +106,11 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     if controller_hook is not None:
         controller = controller_hook(controller)
     birotor = model.birotor(sc.failed_motor)
+    second = sc.start.second_failed_motor
+    if second is not None and second != model.opposite(sc.failed_motor):
+        raise ConfigError(sc.name, "start.second_failed_motor", second,
+                          f"{model.opposite(sc.failed_motor)} offline (motor {sc.failed_motor}'s opposite)",
+                          "is on the flying pair: that is the daemon's to judge (loopback.second_failed_motor)")  # fmt: skip
     if sc.plan_source == "daemon":
         lp = sc.daemon_plan(model)
         full = lp.plan  # it ends with the daemon's own touchdown descent
@@ -231,6 +237,12 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
             ramp = sc.touchdown.thrust_ramp_s
             frac = 0.0 if ramp <= 0.0 else max(0.0, 1.0 - (t - touchdown.t_s) / ramp)
             cmd = tuple(w * math.sqrt(frac) for w in ramp_from)
+        if second is not None and t >= sc.start.second_failure_at_s and plant.health[second - 1, H_LIMIT] > 0.0:
+            kinds = [None] * 4
+            kinds[second - 1] = MOTOR_OFF  # its rotor spins down with the plant's lag, whatever it is commanded
+            if st.reaction_delay_s > 0.0 and coasting:
+                kinds[sc.failed_motor - 1] = UNDRIVEN
+            apply_health(plant, kinds)
         # the command reaches the rotors cmd_delay_sub physics steps later (the failed
         # vehicle's own autopilot command before engagement acts at once)
         step0 = k * n_sub

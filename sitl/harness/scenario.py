@@ -51,6 +51,11 @@ class StartSpec:
     # once (the rotor starts stopped, as before); "motor_off" lets it coast down from the
     # quad hover speed with the plant's spin-down constant (the ESC stops driving it)
     failure_kind: str = spec(choices=("propeller_loss", "motor_off"), default="propeller_loss")
+    # a double failure offline: this motor stops too (its rotor spins down with the plant's lag), second_failure_at_s
+    # of sim time after the start; offline only the failed motor's opposite (the birotor stops it anyway: the landing
+    # must not notice), a flying-pair motor is the daemon's to judge (loopback's second_failed_motor)
+    second_failed_motor: int | None = spec(ge=1, le=4, default=None)
+    second_failure_at_s: float = spec(ge=0.0, le=3600.0, unit="s sim", default=0.0)
 
 
 @dataclass(frozen=True)
