@@ -341,3 +341,126 @@ def test_another_publisher_on_our_dds_command_topic_is_said_to_the_gcs_and_its_e
     finally:
         svc._use_transport("mavlink")
         svc.tlog.close()
+
+
+def test_the_dds_path_survives_100k_hostile_samples_and_datagrams_and_commands_nothing(tmp_path):
+    """Hostile input on the PX4 DDS path (issue 20), a real Cyclone participant on loopback (no PX4): a second
+    companion writes 60,000 samples on the daemon's own command topics (random and non-finite controls, timestamps
+    out of order), 10,000 of a type that is not PX4's under the same type name, and 40,000 UDP datagrams of garbage
+    and of RTPS headers with random submessages go to every participant port of the domain.  The daemon's checks
+    run throughout: it never raises, says who else publishes, sends PX4 no command of its own, and its own motor
+    stream reaches a reader afterwards exactly as sent."""
+    import io
+    import math
+    import random
+    import socket
+    import struct
+    import time
+    from dataclasses import dataclass
+
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.idl import IdlStruct
+    from cyclonedds.idl.types import uint8, uint64
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    from failsafe.daemon import policy as p
+    from failsafe.daemon.dds import TOPICS_IN
+    from failsafe.daemon.dds_types import ActuatorMotors, OffboardControlMode
+    from failsafe.daemon.eventlog import EventLog
+    from failsafe.daemon.service import FailsafeService
+    from failsafe.daemon.tlog import TlogWriter
+
+    @dataclass
+    class NotActuatorMotors(IdlStruct, typename="px4_msgs::msg::dds_::ActuatorMotors_"):
+        timestamp: uint64
+        junk: uint8
+
+    domain, ns = 226, "px4_96"
+    svc = FailsafeService(_dds_settings(domain_id=domain, namespace=ns), connect="udpin://127.0.0.1:9",
+                          log=EventLog("json", io.StringIO()), tlog_path=tmp_path / "t.tlog")  # fmt: skip
+    svc.tlog = TlogWriter(tmp_path / "t.tlog")
+    rng = random.Random(26)
+    logs: list = []
+    now = [1.0]
+
+    def check() -> None:  # the daemon's once-a-second check, as the service runs it
+        now[0] += 1.0
+        logs.extend(a.name for a in svc._dds_publishers(now[0]) if isinstance(a, p.Log))
+
+    try:
+        svc.execute(svc.core.start(0.0))
+        other = DomainParticipant(domain)
+        motors_topic = f"rt/{ns}/fmu/in/actuator_motors"
+        w_motors = DataWriter(other, Topic(other, motors_topic, TOPICS_IN["actuator_motors"]))
+        w_mode = DataWriter(other, Topic(other, f"rt/{ns}/fmu/in/offboard_control_mode", TOPICS_IN["offboard_control_mode"]))
+        deadline = time.monotonic() + 5.0
+        while not svc.dds.other_publishers()[motors_topic]:
+            assert time.monotonic() < deadline, "the second writer was never matched"
+            time.sleep(0.05)
+        specials = (math.nan, math.inf, -math.inf, -1e30, 1e30, -1.0, 2.0)
+        sent = 0
+        for k in range(40_000):
+            c = [rng.choice(specials) if rng.random() < 0.3 else rng.uniform(-1.0, 1.0) for _ in range(12)]
+            w_motors.write(ActuatorMotors(rng.randrange(0, 2**64), rng.randrange(0, 2**64), rng.randrange(0, 2**16), c))
+            if k % 2 == 0:
+                w_mode.write(OffboardControlMode(rng.randrange(0, 2**64), *(rng.random() < 0.5 for _ in range(7))))
+                sent += 1
+            sent += 1
+            if k % 2000 == 0:
+                check()
+        other_p = DomainParticipant(domain)  # a type that is not PX4's, under its type name
+        try:
+            w_wrong = DataWriter(other_p, Topic(other_p, motors_topic, NotActuatorMotors))
+            for k in range(10_000):
+                w_wrong.write(NotActuatorMotors(rng.randrange(0, 2**64), rng.randrange(0, 256)))
+                if k % 2000 == 0:
+                    check()
+            wrong_type = "written"
+        except Exception as exc:  # noqa: BLE001 - Cyclone may refuse the clashing type outright
+            wrong_type = f"refused by Cyclone: {exc!r}"
+        sent += 10_000
+        # the domain's participant ports (DDSI: 7400 + 250 domain + 10/11 + 2 index), garbage and RTPS-shaped
+        base = 7400 + 250 * domain
+        ports = [base + 10 + 2 * i for i in range(31)] + [base + 11 + 2 * i for i in range(31)]
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for k in range(40_000):
+            if k % 2:
+                data = rng.randbytes(rng.randrange(0, 600))
+            else:
+                head = b"RTPS" + bytes((2, 3, 1, 16)) + rng.randbytes(12)
+                subs = b"".join(struct.pack("<BBH", rng.randrange(0, 256), rng.randrange(0, 256), rng.randrange(0, 400))
+                                + rng.randbytes(rng.randrange(0, 64)) for _ in range(rng.randrange(1, 5)))  # fmt: skip
+                data = head + subs
+            try:
+                sock.sendto(data, ("127.0.0.1", ports[k % len(ports)]))
+            except OSError:
+                pass
+            sent += 1
+            if k % 2000 == 0:
+                check()
+                time.sleep(0.005)
+        sock.close()
+        check()
+        assert sent >= 100_000
+        assert "dds_other_publisher" in logs, logs
+        assert svc.dds.counters["motors"] == 0 and svc.dds.counters["commands"] == 0  # it answered none of it
+        assert svc.dds.counters.get("other_samples", 0) > 0
+        # the daemon's own stream still goes out, as sent
+        reader_p = DomainParticipant(domain)
+        reader = DataReader(reader_p, Topic(reader_p, motors_topic, TOPICS_IN["actuator_motors"]))
+        del w_motors, w_mode
+        deadline = time.monotonic() + 5.0
+        got = []
+        while not got:
+            assert time.monotonic() < deadline, "the daemon's ActuatorMotors never reached a reader after the fuzz"
+            svc.dds.publish_motors([0.5, 0.25, math.nan, 0.75], timestamp_us=123)
+            time.sleep(0.05)
+            got = [s for s in reader.take(N=64) if s.timestamp == 123]
+        assert got[-1].control[:2] == [0.5, 0.25] and math.isnan(got[-1].control[2]) and got[-1].control[3] == 0.75
+        print(f"\nDDS fuzz: {sent} samples and datagrams, bad samples {svc.dds.counters['bad_samples']}, "
+              f"others' samples taken {svc.dds.counters.get('other_samples')}, the clashing type {wrong_type}")  # fmt: skip
+    finally:
+        svc._use_transport("mavlink")
+        svc.tlog.close()

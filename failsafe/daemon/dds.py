@@ -246,7 +246,12 @@ class Px4DdsTransport:
         out = {}
         for name, reader in self._watch.items():
             out[self.prefix_in + name] = len(reader.get_matched_publications())
-            reader.take(N=64)  # its samples are not read, only its matches: keep its queue empty
+            try:
+                got = reader.take(N=64)  # its samples are not read, only its matches: keep its queue empty
+            except Exception:  # noqa: BLE001 - another writer's sample that does not decode must not end the daemon
+                self.counters["bad_samples"] += 1
+                continue
+            self.counters["other_samples"] = self.counters.get("other_samples", 0) + len(got)
         return out
 
     def matched_px4(self) -> dict[str, bool]:
