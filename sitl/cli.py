@@ -737,6 +737,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_px4_cli(sub)  # px4-sim: our physics as PX4 SITL's simulator_mavlink peer
     add_px4_run_cli(sub)  # px4-run: the real PX4 SITL (+ agent) on it
+    from sitl.harness.firmware_soak import add_cli as add_firmware_soak_cli
+
+    add_firmware_soak_cli(sub)  # firmware-soak: healthy flights on the real firmware, the daemon's detector peak
 
     cr = sub.add_parser(
         "config-reference", help="print every SITL config key with its type, range, unit, default and source (Markdown)"

@@ -142,7 +142,7 @@ def answer_control(ctrl: socket.socket, handle, drain_events, log) -> None:
 def control_reply(core: ExternalBackend, req: dict, io_status: dict, own: tuple[str, ...]) -> dict:
     """The control port's requests both backends answer: ``status`` (the core's, the wall clock's
     ``mono_ns`` and the I/O's ``io_status``) and ``motor`` (fail or restore an airframe motor in the
-    physics); any other is an error naming these and the backend's ``own``."""
+    physics) and ``wind``; any other is an error naming these and the backend's ``own``."""
     cmd = req.get("cmd")
     if cmd == "status":
         return {**core.status(), "mono_ns": time.monotonic_ns(), **io_status}
@@ -159,7 +159,13 @@ def control_reply(core: ExternalBackend, req: dict, io_status: dict, own: tuple[
             return {"error": f"failed = {failed!r} (allowed: true or false)"}
         core.set_failed(motor, failed)
         return {"ok": True, "failed_motors": core.physics.failed_motors, "sim_time_s": core.t_s}
-    return {"error": f"cmd = {cmd!r} (allowed: {', '.join(('status', 'motor') + own)})"}
+    if cmd == "wind":  # wind and gusts from now on (a gust_seed: the same gusts in every run)
+        try:
+            core.set_wind(req.get("wind_ned_m_s"), req.get("gust_sd_m_s", 0.0), req.get("gust_seed"))
+        except (TypeError, ValueError) as exc:
+            return {"error": str(exc)}
+        return {"ok": True, "sim_time_s": core.t_s}
+    return {"error": f"cmd = {cmd!r} (allowed: {', '.join(('status', 'motor', 'wind') + own)})"}
 
 
 def run_backend(args, core: ExternalBackend, serve, bind: tuple[str, int], banner: str, log) -> int:

@@ -286,12 +286,6 @@ class _Io:
 
 def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
     cmd = req.get("cmd")
-    if cmd == "wind":
-        try:
-            core.set_wind(req.get("wind_ned_m_s"), req.get("gust_sd_m_s", 0.0), req.get("gust_seed"))
-        except (TypeError, ValueError) as exc:
-            return {"error": str(exc)}
-        return {"ok": True, "sim_time_s": core.t_s}
     if cmd == "controls_log":
         since, limit = req.get("since_mono_ns", 0), min(int(req.get("limit", 500)), 600)  # < 64 kB: one datagram
         if not isinstance(since, int):
@@ -314,7 +308,7 @@ def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
         if quat:  # with the attitude quaternion: half as many rows fit in one datagram
             return {"rows": [list(r) for r in io.truth if r[0] >= since][:500]}  # < 64 kB: one datagram
         return {"rows": [list(r[:3]) for r in io.truth if r[0] >= since][:1000]}
-    own = ("wind", "pace", "controls_log", "truth_log")
+    own = ("pace", "controls_log", "truth_log")
     return backend_io.control_reply(core, req, {"actuator_messages": io.received}, own)
 
 
