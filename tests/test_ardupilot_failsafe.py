@@ -83,6 +83,23 @@ def test_a_chipped_propeller_is_reported_weak_and_never_engaged_on_real_arducopt
     assert r["land_touchdown"]["outcome"] == "landed", r
 
 
+def test_a_hard_healthy_flight_in_gusts_never_engages_and_keeps_its_margin_on_real_arducopter(vehicle):
+    """Issue 20's real-firmware false-alarm flights, one of `sitl firmware-soak`'s (seed 2026, flight 2: 2.3 m/s gusts,
+    7 m/s dashes reversed at speed, hard stops, climbs and drops): the daemon watches from the take-off to the disarm
+    and never detects or engages; its own detector_peak stays below half the threshold."""
+    from failsafe.core.settings import load_settings
+    from sitl.harness.ardupilot_flights import DAEMON_CONFIG
+    from sitl.harness.firmware_soak import draw_plan, fly_ardupilot
+
+    sitl, gcs = vehicle
+    threshold_s = load_settings(DAEMON_CONFIG).detection.model.cusum_threshold_s
+    r = fly_ardupilot(sitl, gcs, draw_plan(2026, 2), threshold_s)
+    FIGURES.append(r)
+    assert r["engagements"] == 0 and r["detections"] == [] and r["motor_degraded"] == [], r
+    assert r["touchdown"] == "landed" and r["max_speed_m_s"] > 5.0, r
+    assert r["judged_s"] > 20.0 and r["peak_fraction_of_threshold"] < 0.5, r  # measured: 0, one-sample loss 0.03
+
+
 def test_script_releases_the_motors_when_the_daemon_dies_mid_landing(vehicle):
     """SIGKILL the daemon 2 s into the landing: the script's timeout hands the outputs back to ArduPilot.
     Last in the module: what ArduPilot then does on three rotors (reported) may leave the vehicle

@@ -31,6 +31,10 @@ from failsafe.model.rotation import tilt_deg
 VMAX_XY_M_S = 8.0  # m/s, the dashes' top speed: both autopilots' configured limit is above it (WPNAV_SPEED / MPC_XY_VEL_MAX)
 CLIMB_M_S, DROP_M_S = 3.0, 2.0  # m/s, the vertical segments (issue 20: "3 m/s climbs and drops"; PX4's MPC_Z_VEL_MAX_DN)
 HEIGHT_RANGE_M = (5.0, 18.0)  # m above the rest height: a climb below, a drop above, either between
+# PX4 flies the segments as waypoints at this cruise speed (PX4 default 5 m/s; MPC_XY_VEL_MAX 12): stepped offboard
+# velocity setpoints flip PX4 v1.16.1 on this airframe (3 of 4 flights, its own estimate tracking the truth within
+# 7 deg through the roll: the controller, not the estimator; rate gains x0.2 / x0.35 and airmode did not help)
+PX4_CAMPAIGN_PARAMS = {"MPC_XY_CRUISE": 8.0}
 
 
 @dataclass(frozen=True)
@@ -147,6 +151,29 @@ def fly_segments(plan: FlightPlan, truth, send_velocity, watch: TruthWatch, *, a
             time.sleep(period_s)
 
 
+def fly_waypoints(plan: FlightPlan, truth, goto, watch: TruthWatch, *, home_ned_m) -> None:
+    """The same segments as waypoints for the autopilot's own trajectory generator: each segment's velocity times
+    its duration from where the vehicle is (the reversal flies straight back), the height climbed or dropped at
+    CLIMB_M_S / DROP_M_S within HEIGHT_RANGE_M; ``goto(north_m, east_m, height_m)`` from ``home_ned_m``; the next
+    waypoint goes out on arrival (1 m) or after three times the segment's duration."""
+    lo, hi = HEIGHT_RANGE_M
+    for vn, ve, seconds, kind in plan.segments:
+        st = truth()
+        h = watch.add(st)
+        p = st["pos_ned_m"]
+        dh = {"climb": CLIMB_M_S * seconds, "drop": -DROP_M_S * seconds}.get(kind, 0.0)
+        target = (p[0] + vn * seconds - home_ned_m[0], p[1] + ve * seconds - home_ned_m[1], min(hi, max(lo, h + dh)))
+        goto(*target)
+        end = time.monotonic() + 3.0 * seconds
+        while time.monotonic() < end:
+            st = truth()
+            h = watch.add(st)
+            q = st["pos_ned_m"]
+            if math.dist((q[0] - home_ned_m[0], q[1] - home_ned_m[1], h), target) < 1.0:
+                break
+            time.sleep(0.05)
+
+
 def _wait_truth(truth, watch: TruthWatch, done, timeout_s: float, what: str, error) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -166,7 +193,7 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, accel_m_s2
     """One healthy flight on the booted ArduCopter (``sitl`` :class:`sitl.harness.ardupilot.ArduPilotSitl`, ``gcs``
     its :class:`sitl.harness.ardupilot_gcs.Gcs`): the daemon from before the take-off to after the disarm."""
     from sitl.harness.ardupilot import ArduPilotError
-    from sitl.harness.ardupilot_flights import _on_the_ground_repaired, rest_down_m, start_daemon, take_off
+    from sitl.harness.ardupilot_flights import FORCE_DISARM, _on_the_ground_repaired, rest_down_m, start_daemon, take_off
 
     _on_the_ground_repaired(sitl, gcs)
     sitl.backend_request({"cmd": "wind", "wind_ned_m_s": list(plan.wind_ned_m_s), "gust_sd_m_s": plan.gust_sd_m_s,
@@ -188,10 +215,17 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, accel_m_s2
         fly_segments(plan, sitl.truth, velocity, watch, accel_m_s2=accel_m_s2)
         gcs.set_mode("LAND")
         td = _wait_truth(sitl.truth, watch, lambda st: len(st["touchdowns"]) > n_td, 90.0, "LAND's touchdown", ArduPilotError)
-        gcs.wait(lambda: not gcs.armed(), 30.0, "ArduCopter's disarm after LAND")
+        disarm = "auto"
+        try:
+            gcs.wait(lambda: not gcs.armed(), 15.0, "ArduCopter's disarm after LAND")
+        except ArduPilotError:  # its land detector can wait out a gusty touchdown: the pilot disarms
+            gcs.command(gcs.mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM)
+            gcs.wait(lambda: not gcs.armed(), 10.0, "the pilot's disarm after LAND")
+            disarm = "by the pilot, 15 s after the touchdown"
         daemon.wait("detector_peak", 5.0)
         out = {"flight": plan.index, "autopilot": "ardupilot", "wind_ned_m_s": list(plan.wind_ned_m_s),
-               "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": td["touchdowns"][n_td]["outcome"], **watch.figures()}  # fmt: skip
+               "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": td["touchdowns"][n_td]["outcome"], "disarm": disarm,
+               **watch.figures()}  # fmt: skip
     finally:
         daemon.stop()
         _on_the_ground_repaired(sitl, gcs, wait=False)
@@ -244,9 +278,11 @@ class _Loop:
 
 
 def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold_s: float, *,
-            accel_m_s2: float | None = None, log=print) -> dict:  # fmt: skip
+            accel_m_s2: float | None = None, manoeuvre: str = "goto", log=print) -> dict:  # fmt: skip
     """One healthy flight on the booted PX4 (``px4`` :class:`sitl.harness.px4.Px4Sitl`; MAVSDK's telemetry,
-    action and offboard plugins driven through ``run``), the px4-dds daemon on the companion link ``port``."""
+    action and offboard plugins driven through ``run``), the px4-dds daemon on the companion link ``port``.
+    ``manoeuvre`` "goto": the segments as waypoints PX4's own trajectory generator flies at MPC_XY_CRUISE (the
+    campaign's default: see PX4_MANOEUVRE); "offboard": offboard velocity setpoints, as on ArduCopter."""
     from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
 
     from sitl.harness.px4 import Px4Error, mavsdk_takeoff, start_dds_daemon
@@ -262,23 +298,30 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
 
     try:
         daemon.wait("vehicle_found", 30.0)
-        home = truth()["pos_ned_m"][2]
+        home_ned = truth()["pos_ned_m"]
+        home = home_ned[2]
         watch = TruthWatch(home)
         n_td = len(truth()["touchdowns"])
         run(mavsdk_takeoff(tel, act, plan.takeoff_m))
         _wait_truth(truth, watch, lambda st: home - st["pos_ned_m"][2] > plan.takeoff_m - 0.3, 60.0, "the take-off", Px4Error)
-        run(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
-        run(offboard.start())
-        try:
-            fly_segments(
-                plan,
-                truth,
-                lambda vn, ve, vd: run(offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))),
-                watch,
-                accel_m_s2=accel_m_s2,
-            )
-        finally:
-            run(offboard.stop())
+        if manoeuvre == "offboard":
+            run(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
+            run(offboard.start())
+            try:
+                fly_segments(plan, truth, lambda vn, ve, vd: run(offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))),
+                             watch, accel_m_s2=accel_m_s2)  # fmt: skip
+            finally:
+                run(offboard.stop())
+        else:
+            origin = run(tel.home())
+            dlat = 1.0 / 111_111.0
+            dlon = 1.0 / (111_111.0 * math.cos(math.radians(origin.latitude_deg)))
+
+            def goto(north_m, east_m, height_m):
+                run(act.goto_location(origin.latitude_deg + north_m * dlat, origin.longitude_deg + east_m * dlon,
+                                      origin.absolute_altitude_m + height_m, 0.0))  # fmt: skip
+
+            fly_waypoints(plan, truth, goto, watch, home_ned_m=home_ned)
         run(act.land())
         td = _wait_truth(truth, watch, lambda st: len(st["touchdowns"]) > n_td, 90.0, "LAND's touchdown", Px4Error)
 
@@ -288,10 +331,17 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
                     if not armed:
                         return
 
-        run(asyncio.wait_for(disarmed(), 30.0))
+        disarm = "auto"
+        try:
+            run(asyncio.wait_for(disarmed(), 15.0))
+        except TimeoutError:  # its land detector can wait out a gusty touchdown: the pilot disarms
+            run(act.kill())
+            run(asyncio.wait_for(disarmed(), 10.0))
+            disarm = "by the pilot, 15 s after the touchdown"
         daemon.wait("detector_peak", 5.0)
         out = {"flight": plan.index, "autopilot": "px4", "wind_ned_m_s": list(plan.wind_ned_m_s),
-               "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": td["touchdowns"][n_td]["outcome"], **watch.figures()}  # fmt: skip
+               "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": td["touchdowns"][n_td]["outcome"], "disarm": disarm,
+               **watch.figures()}  # fmt: skip
     finally:
         daemon.stop()
     out.update(daemon_verdict([e for _, e in daemon.events], threshold_s))
@@ -300,7 +350,7 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
 
 
 def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_dir: Path | None = None, params=None,
-            accel_m_s2: float | None = None, log=print) -> list[dict]:  # fmt: skip
+            accel_m_s2: float | None = None, manoeuvre: str = "goto", log=print) -> list[dict]:  # fmt: skip
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError
@@ -311,7 +361,7 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
 
     run = _Loop()
     rows = []
-    with Px4Sitl(px4_dir, agent=True, work_dir=work_dir, params=params) as px4:
+    with Px4Sitl(px4_dir, agent=True, work_dir=work_dir, params={**PX4_CAMPAIGN_PARAMS, **(params or {})}) as px4:
 
         async def connect():
             drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
@@ -326,7 +376,8 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
         log(f"PX4 v1.16.1 instance {px4.instance}, simulator in real time; logs in {px4.work_dir}")
         for plan in plans:
             try:
-                rows.append(fly_px4(px4, run, tel, act, off, port, plan, threshold_s, accel_m_s2=accel_m_s2, log=log))
+                rows.append(fly_px4(px4, run, tel, act, off, port, plan, threshold_s, accel_m_s2=accel_m_s2,
+                                    manoeuvre=manoeuvre, log=log))  # fmt: skip
             except (Px4Error, TimeoutError, ActionError, OffboardError) as exc:
                 rows.append({"flight": plan.index, "autopilot": "px4", "error": repr(exc)})
             log(_line(rows[-1]))
@@ -359,6 +410,7 @@ def summarise(rows: list[dict], autopilot: str, seed: int) -> dict:
         "flights_flown": len(flown),
         "errors": [r for r in rows if "error" in r],
         "engagements": sum(r["engagements"] for r in flown),
+        "disarmed_by_the_pilot": sum(1 for r in flown if r.get("disarm") != "auto"),
         "detections": sum(len(r["detections"]) for r in flown),
         "motor_degraded_warnings": sum(len(r["motor_degraded"]) for r in flown),
         "judged_s": round(sum(r["judged_s"] or 0.0 for r in flown), 1),
