@@ -31,10 +31,7 @@ from failsafe.model.rotation import tilt_deg
 VMAX_XY_M_S = 8.0  # m/s, the dashes' top speed: both autopilots' configured limit is above it (WPNAV_SPEED / MPC_XY_VEL_MAX)
 CLIMB_M_S, DROP_M_S = 3.0, 2.0  # m/s, the vertical segments (issue 20: "3 m/s climbs and drops"; PX4's MPC_Z_VEL_MAX_DN)
 HEIGHT_RANGE_M = (5.0, 18.0)  # m above the rest height: a climb below, a drop above, either between
-# PX4 flies the segments as waypoints at this cruise speed (PX4 default 5 m/s; MPC_XY_VEL_MAX 12): stepped offboard
-# velocity setpoints flip PX4 v1.16.1 on this airframe (3 of 4 flights, its own estimate tracking the truth within
-# 7 deg through the roll: the controller, not the estimator; rate gains x0.2 / x0.35 and airmode did not help)
-PX4_CAMPAIGN_PARAMS = {"MPC_XY_CRUISE": 8.0}
+PX4_LOCKSTEP_WAIT_S = 0.05  # s wall: see run_px4
 
 
 @dataclass(frozen=True)
@@ -151,29 +148,6 @@ def fly_segments(plan: FlightPlan, truth, send_velocity, watch: TruthWatch, *, a
             time.sleep(period_s)
 
 
-def fly_waypoints(plan: FlightPlan, truth, goto, watch: TruthWatch, *, home_ned_m) -> None:
-    """The same segments as waypoints for the autopilot's own trajectory generator: each segment's velocity times
-    its duration from where the vehicle is (the reversal flies straight back), the height climbed or dropped at
-    CLIMB_M_S / DROP_M_S within HEIGHT_RANGE_M; ``goto(north_m, east_m, height_m)`` from ``home_ned_m``; the next
-    waypoint goes out on arrival (1 m) or after three times the segment's duration."""
-    lo, hi = HEIGHT_RANGE_M
-    for vn, ve, seconds, kind in plan.segments:
-        st = truth()
-        h = watch.add(st)
-        p = st["pos_ned_m"]
-        dh = {"climb": CLIMB_M_S * seconds, "drop": -DROP_M_S * seconds}.get(kind, 0.0)
-        target = (p[0] + vn * seconds - home_ned_m[0], p[1] + ve * seconds - home_ned_m[1], min(hi, max(lo, h + dh)))
-        goto(*target)
-        end = time.monotonic() + 3.0 * seconds
-        while time.monotonic() < end:
-            st = truth()
-            h = watch.add(st)
-            q = st["pos_ned_m"]
-            if math.dist((q[0] - home_ned_m[0], q[1] - home_ned_m[1], h), target) < 1.0:
-                break
-            time.sleep(0.05)
-
-
 def _wait_truth(truth, watch: TruthWatch, done, timeout_s: float, what: str, error) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -278,11 +252,9 @@ class _Loop:
 
 
 def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold_s: float, *,
-            accel_m_s2: float | None = None, manoeuvre: str = "goto", log=print) -> dict:  # fmt: skip
+            accel_m_s2: float | None = None, log=print) -> dict:  # fmt: skip
     """One healthy flight on the booted PX4 (``px4`` :class:`sitl.harness.px4.Px4Sitl`; MAVSDK's telemetry,
-    action and offboard plugins driven through ``run``), the px4-dds daemon on the companion link ``port``.
-    ``manoeuvre`` "goto": the segments as waypoints PX4's own trajectory generator flies at MPC_XY_CRUISE (the
-    campaign's default: see PX4_MANOEUVRE); "offboard": offboard velocity setpoints, as on ArduCopter."""
+    action and offboard plugins driven through ``run``), the px4-dds daemon on the companion link ``port``."""
     from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
 
     from sitl.harness.px4 import Px4Error, mavsdk_takeoff, start_dds_daemon
@@ -298,30 +270,18 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
 
     try:
         daemon.wait("vehicle_found", 30.0)
-        home_ned = truth()["pos_ned_m"]
-        home = home_ned[2]
+        home = truth()["pos_ned_m"][2]
         watch = TruthWatch(home)
         n_td = len(truth()["touchdowns"])
         run(mavsdk_takeoff(tel, act, plan.takeoff_m))
         _wait_truth(truth, watch, lambda st: home - st["pos_ned_m"][2] > plan.takeoff_m - 0.3, 60.0, "the take-off", Px4Error)
-        if manoeuvre == "offboard":
-            run(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
-            run(offboard.start())
-            try:
-                fly_segments(plan, truth, lambda vn, ve, vd: run(offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))),
-                             watch, accel_m_s2=accel_m_s2)  # fmt: skip
-            finally:
-                run(offboard.stop())
-        else:
-            origin = run(tel.home())
-            dlat = 1.0 / 111_111.0
-            dlon = 1.0 / (111_111.0 * math.cos(math.radians(origin.latitude_deg)))
-
-            def goto(north_m, east_m, height_m):
-                run(act.goto_location(origin.latitude_deg + north_m * dlat, origin.longitude_deg + east_m * dlon,
-                                      origin.absolute_altitude_m + height_m, 0.0))  # fmt: skip
-
-            fly_waypoints(plan, truth, goto, watch, home_ned_m=home_ned)
+        run(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
+        run(offboard.start())
+        try:
+            fly_segments(plan, truth, lambda vn, ve, vd: run(offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))),
+                         watch, accel_m_s2=accel_m_s2)  # fmt: skip
+        finally:
+            run(offboard.stop())
         run(act.land())
         td = _wait_truth(truth, watch, lambda st: len(st["touchdowns"]) > n_td, 90.0, "LAND's touchdown", Px4Error)
 
@@ -350,7 +310,7 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
 
 
 def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_dir: Path | None = None, params=None,
-            accel_m_s2: float | None = None, manoeuvre: str = "goto", log=print) -> list[dict]:  # fmt: skip
+            accel_m_s2: float | None = None, log=print) -> list[dict]:  # fmt: skip
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError
@@ -361,7 +321,7 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
 
     run = _Loop()
     rows = []
-    with Px4Sitl(px4_dir, agent=True, work_dir=work_dir, params={**PX4_CAMPAIGN_PARAMS, **(params or {})}) as px4:
+    with Px4Sitl(px4_dir, agent=True, work_dir=work_dir, params=params) as px4:
 
         async def connect():
             drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
@@ -372,12 +332,15 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
         tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
         (port,) = free_udp_ports(1)
         add_companion_link(px4, port)
-        px4.sim_request({"cmd": "pace", "realtime": True})
+        # PX4 flies itself throughout (the daemon only watches): a step waits for its outputs up to 50 ms of wall time.
+        # With the default 4 ms (for OFFBOARD direct_actuator, where PX4 answers only the DDS commands' steps) a loaded
+        # machine held PX4's outputs for 126-744 steps a flight and PX4 flipped in 8 m/s reversals (3 of 4 flights);
+        # with 50 ms, none late in flight and no flip
+        px4.sim_request({"cmd": "pace", "realtime": True, "lockstep_wait_s": PX4_LOCKSTEP_WAIT_S})
         log(f"PX4 v1.16.1 instance {px4.instance}, simulator in real time; logs in {px4.work_dir}")
         for plan in plans:
             try:
-                rows.append(fly_px4(px4, run, tel, act, off, port, plan, threshold_s, accel_m_s2=accel_m_s2,
-                                    manoeuvre=manoeuvre, log=log))  # fmt: skip
+                rows.append(fly_px4(px4, run, tel, act, off, port, plan, threshold_s, accel_m_s2=accel_m_s2, log=log))
             except (Px4Error, TimeoutError, ActionError, OffboardError) as exc:
                 rows.append({"flight": plan.index, "autopilot": "px4", "error": repr(exc)})
             log(_line(rows[-1]))
