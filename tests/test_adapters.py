@@ -225,3 +225,75 @@ def test_auto_picks_px4_dds_for_a_px4_of_v1_14_or_later_from_its_autopilot_versi
             assert len(ids) == 1 and daemon.events("overrides_unsupported") == []
     finally:
         daemon.stopped()
+
+
+def _random_ardupilot_frame(rng) -> object:
+    """A well-formed frame of a type the ArduPilot adapter decodes, every field drawn over its whole range (floats
+    with NaN and inf among them), STATUSTEXTs with the script's own prefixes among random text."""
+    import math
+
+    def u(bits):
+        return rng.randrange(0, 2**bits)
+
+    def i(bits):
+        return rng.randrange(-(2 ** (bits - 1)), 2 ** (bits - 1))
+
+    def f():
+        return rng.choice((math.nan, math.inf, -math.inf, 0.0, 1e38, -1e38, rng.uniform(-1e6, 1e6)))
+
+    kind = rng.randrange(8)
+    if kind == 0:
+        return d.MAVLink_heartbeat_message(rng.randrange(256), rng.randrange(256), u(8), u(32), u(8), 3)
+    if kind == 1:
+        return d.MAVLink_esc_telemetry_1_to_4_message(
+            *([[u(8) for _ in range(4)]] + [[u(16) for _ in range(4)] for _ in range(5)])
+        )
+    if kind == 2:
+        return d.MAVLink_servo_output_raw_message(u(32), u(8), *(u(16) for _ in range(8)))
+    if kind == 3:
+        return d.MAVLink_raw_imu_message(u(64), *(i(16) for _ in range(9)))
+    if kind == 4:
+        return d.MAVLink_scaled_imu_message(u(32), *(i(16) for _ in range(9)))
+    if kind == 5:
+        name = rng.choice((b"BRF_HZ", b"BRF_TIMEOUT_MS", bytes(rng.randrange(32, 127) for _ in range(rng.randrange(1, 17)))))
+        return d.MAVLink_param_value_message(name, f(), d.MAV_PARAM_TYPE_REAL32, u(16), u(16))
+    if kind == 6:
+        text = rng.choice(("BRF: engaged by 1/191, checks off", "BRF: released after 100 ms silence", "BRF: ", "")) + "".join(
+            chr(rng.randrange(32, 127)) for _ in range(rng.randrange(0, 40))
+        )
+        return d.MAVLink_statustext_message(rng.randrange(256), text[:50].encode())
+    return d.MAVLink_attitude_quaternion_message(u(32), f(), f(), f(), f(), f(), f(), f())
+
+
+@pytest.mark.slow  # about 20 s
+def test_the_ardupilot_path_takes_100k_fuzzed_vehicle_frames_without_an_error():
+    """Hostile input on the ArduPilot adapter (issue 20): 100,000 well-formed frames of every type it decodes, fields
+    over their whole range, from the vehicle's own id into the daemon's policy with the adapter forced: no handler
+    error, and every figure the adapter hands on is finite (the policy's own range checks take it from there)."""
+    import math
+    import random
+
+    from failsafe.control.controllers import load_gains
+    from failsafe.daemon import policy as pol
+    from failsafe.model.airframe import load_airframe
+
+    rng = random.Random(2020)
+    ap = ArduPilotAdapter(AP_SETTINGS)
+    s = AP_SETTINGS
+    gains = load_gains(s.control.controller, s.path(s.control.gains))
+    core = pol.DaemonCore(s, load_airframe(s.path(s.airframe)), gains, now_s=0.0, connect="udpin://127.0.0.1:14541")
+    core.start(0.0)
+    addr = ("127.0.0.1", 14555)
+    n_decoded = 0
+    for k in range(100_000):
+        msg = _random_ardupilot_frame(rng)
+        for obj in ap.decode(wire(msg)):
+            n_decoded += 1
+            for name in ("fractions", "gyro_frd_rad_s", "specific_force_frd_m_s2"):
+                vals = getattr(obj, name, ())
+                assert all(math.isfinite(v) for v in vals), (msg, obj)
+        core.receive(msg.pack(VEHICLE), addr, k * 0.001)
+        if k % 10 == 0:
+            core.stream_tick(k * 0.001)
+    assert core.counters.get("handler_errors", 0) == 0, core.counters
+    assert core.counters["datagrams"] == 100_000 and n_decoded > 50_000
