@@ -219,6 +219,8 @@ ALLOWED = {
     "sitl ardupilot-fly": "the real ArduCopter SITL",
     "sitl ardupilot-failsafe": "the real ArduCopter SITL",
     "sitl px4-run": "the real PX4 v1.16.1 SITL and its uXRCE-DDS agent",
+    "sitl firmware-soak": "the real ArduCopter or PX4 SITL, a minute of real time a flight (tests/test_ardupilot_failsafe.py "
+    "flies one of its drawn flights on the module's instance)",
     "PX4_SYS_AUTOSTART=": "the real PX4 v1.16.1 SITL, started by hand",
     "python bench/px4_failsafe.py": "flights on the real PX4 v1.16.1 SITL; the script's own start and argument check run as a "
     "fresh process in test_readme_commands.py::test_bench_px4_failsafe_starts_as_a_fresh_process_and_refuses_bad_motors_by_name",

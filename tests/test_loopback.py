@@ -145,6 +145,19 @@ def test_propeller_loss_detected_within_150ms(tmp_path):
     assert det["source"] == "rpm_high" and det["kind"] == "propeller_loss" and det["motor"] == 2
 
 
+def _sitl_and_daemon(procs: Processes, sc, out, duration_s: int):
+    """`sitl run` (lockstep, ``duration_s`` of sim time, its report to out/sitl.json) and `failsafe run` watching it
+    (JSON events to out/f.jsonl): the SITL's process and the ports."""
+    ports = Ports.fresh()
+    s_cfg = sitl_config(sc, ports, out)
+    f_cfg = failsafe_config(sc, ports, out, lockstep=True)
+    sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--lockstep", "--duration", str(duration_s),
+                                "--report", str(out / "sitl.json")], out / "sitl.log")  # fmt: skip
+    procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
+                             "--tlog", str(out / "f.tlog")], out / "f.jsonl")  # fmt: skip
+    return sitl, ports
+
+
 async def _aggressive_flight(url: str, proc: subprocess.Popen) -> int:
     """Fly corner to corner of a 20 m square at full speed, changing height, until the SITL stops."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -188,15 +201,9 @@ def test_no_false_alarm_in_ten_minutes_of_hover_and_aggressive_flight(tmp_path):
     sc = dataclasses.replace(
         sc, loopback=dataclasses.replace(sc.loopback, sitl={"wind": {"gust_sd_m_s": 1.5, "wind_ned_m_s": [2.0, 1.0, 0.0]}})
     )
-    ports = Ports.fresh()
     procs = Processes()
     try:
-        s_cfg = sitl_config(sc, ports, tmp_path)
-        f_cfg = failsafe_config(sc, ports, tmp_path, lockstep=True)
-        sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--lockstep", "--duration", "600",
-                                    "--report", str(tmp_path / "sitl.json")], tmp_path / "sitl.log")  # fmt: skip
-        procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
-                                 "--tlog", str(tmp_path / "f.tlog")], tmp_path / "f.jsonl")  # fmt: skip
+        sitl, ports = _sitl_and_daemon(procs, sc, tmp_path, 600)
         legs = asyncio.run(_aggressive_flight(f"udpin://127.0.0.1:{ports.gcs_client}", sitl))
         sitl.wait(600)
         procs.stop("failsafe")
@@ -254,16 +261,10 @@ def test_a_chipped_propeller_in_loopback_is_reported_weak_and_never_engaged(tmp_
     (SIM_MOT2_THRUST 0.8, the ESC reports nothing); the vehicle's autopilot holds it as a quad; the daemon warns the
     GCS with the estimated loss and never engages."""
     sc = scenario("hover_failure_x")
-    ports = Ports.fresh()
     procs = Processes()
     texts: list[str] = []
     try:
-        s_cfg = sitl_config(sc, ports, tmp_path)
-        f_cfg = failsafe_config(sc, ports, tmp_path, lockstep=True)
-        sitl = procs.start("sitl", [str(BIN / "sitl"), "run", "--config", str(s_cfg), "--lockstep", "--duration", "40",
-                                    "--report", str(tmp_path / "sitl.json")], tmp_path / "sitl.log")  # fmt: skip
-        procs.start("failsafe", [str(BIN / "failsafe"), "run", "--config", str(f_cfg), "--log-format", "json",
-                                 "--tlog", str(tmp_path / "f.tlog")], tmp_path / "f.jsonl")  # fmt: skip
+        sitl, ports = _sitl_and_daemon(procs, sc, tmp_path, 40)
         asyncio.run(_hover_then_chip(f"udpin://127.0.0.1:{ports.gcs_client}", sitl, 2, 0.8, texts))
         sitl.wait(60)
         procs.stop("failsafe")

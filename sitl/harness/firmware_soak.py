@@ -100,6 +100,11 @@ def daemon_verdict(events: list[dict], threshold_s: float) -> dict:
     }
 
 
+def _flight_row(plan: FlightPlan, autopilot: str, touchdown: str, disarm: str, watch) -> dict:
+    return {"flight": plan.index, "autopilot": autopilot, "wind_ned_m_s": list(plan.wind_ned_m_s),
+            "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": touchdown, "disarm": disarm, **watch.figures()}  # fmt: skip
+
+
 class TruthWatch:
     """The flight's figures from the physics' true state, sampled as the runner polls it."""
 
@@ -197,9 +202,7 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, accel_m_s2
             gcs.wait(lambda: not gcs.armed(), 10.0, "the pilot's disarm after LAND")
             disarm = "by the pilot, 15 s after the touchdown"
         daemon.wait("detector_peak", 5.0)
-        out = {"flight": plan.index, "autopilot": "ardupilot", "wind_ned_m_s": list(plan.wind_ned_m_s),
-               "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": td["touchdowns"][n_td]["outcome"], "disarm": disarm,
-               **watch.figures()}  # fmt: skip
+        out = _flight_row(plan, "ardupilot", td["touchdowns"][n_td]["outcome"], disarm, watch)
     finally:
         daemon.stop()
         _on_the_ground_repaired(sitl, gcs, wait=False)
@@ -299,9 +302,7 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
             run(asyncio.wait_for(disarmed(), 10.0))
             disarm = "by the pilot, 15 s after the touchdown"
         daemon.wait("detector_peak", 5.0)
-        out = {"flight": plan.index, "autopilot": "px4", "wind_ned_m_s": list(plan.wind_ned_m_s),
-               "gust_sd_m_s": plan.gust_sd_m_s, "touchdown": td["touchdowns"][n_td]["outcome"], "disarm": disarm,
-               **watch.figures()}  # fmt: skip
+        out = _flight_row(plan, "px4", td["touchdowns"][n_td]["outcome"], disarm, watch)
     finally:
         daemon.stop()
     out.update(daemon_verdict([e for _, e in daemon.events], threshold_s))
