@@ -256,6 +256,73 @@ def test_the_daemon_opens_the_dds_transport_for_px4_dds_and_streams_offboard_con
     assert svc.dds is None
 
 
+def test_the_offboard_heartbeat_stands_off_while_another_controller_flies_offboard_and_returns_at_the_engagement(tmp_path):
+    """px4-dds: PX4 takes the latest OffboardControlMode of any source, so our direct_actuator heartbeat beside a
+    GCS's or an offboard node's setpoints took PX4's attitude control away (measured in `sitl firmware-soak`: the
+    healthy PX4 flipped in offboard manoeuvres).  While the vehicle is in OFFBOARD and we only monitor, the
+    heartbeat pauses (the GCS hears why); it streams again when the vehicle leaves OFFBOARD or when we engage.
+    A real Cyclone participant on loopback (no PX4); the vehicle's HEARTBEATs through the policy."""
+    import io
+    import time
+
+    from pymavlink.dialects.v20 import common
+
+    from failsafe.core.machine import RequestControl
+    from failsafe.daemon import policy as p
+    from failsafe.daemon.eventlog import EventLog
+    from failsafe.daemon.service import FailsafeService
+    from failsafe.daemon.tlog import TlogWriter
+    from failsafe.mavlink import PX4_MAIN_MODE, dialect, new_encoder, px4_custom_mode
+
+    enc = new_encoder(1, 1)
+    armed = dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+    def heartbeat(main: str) -> bytes:
+        mode = px4_custom_mode(PX4_MAIN_MODE[main], 0)
+        return dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_PX4, armed, mode,
+                                                 dialect.MAV_STATE_ACTIVE, 3).pack(enc)  # fmt: skip
+
+    svc = FailsafeService(_dds_settings(domain_id=225, namespace="px4_95", offboard_rate_hz=50.0), connect="udpin://127.0.0.1:9",
+                          log=EventLog("json", io.StringIO()), tlog_path=tmp_path / "t.tlog")  # fmt: skip
+    svc.tlog = TlogWriter(tmp_path / "t.tlog")
+    addr = ("127.0.0.1", 14580)
+    try:
+        svc.execute(svc.core.start(0.0))
+        acts = svc.core.receive(heartbeat("POSCTL"), addr, 1.0)
+        assert not [a for a in acts if isinstance(a, p.OffboardStream)]
+        acts = svc.core.receive(heartbeat("OFFBOARD"), addr, 2.0)  # another controller's OFFBOARD
+        assert p.OffboardStream(False) in acts
+        (log,) = [a for a in acts if isinstance(a, p.Log) and a.name == "offboard_by_another"]
+        assert log.fields["started"] is True
+        mav = common.MAVLink(None)
+        texts = [m.text for a in acts if isinstance(a, p.Send) for f in a.frames for m in (mav.parse_buffer(f) or [])
+                 if m.get_type() == "STATUSTEXT"]  # fmt: skip
+        assert texts == ["Failsafe: OFFBOARD by another, DDS stream paused"], texts
+        svc.execute(acts)
+        time.sleep(0.05)
+        paused_at = svc.dds.counters["offboard_mode"]
+        time.sleep(0.3)
+        assert svc.dds.counters["offboard_mode"] == paused_at and svc.dds.counters["offboard_paused"] == 1
+        assert not [a for a in svc.core.receive(heartbeat("OFFBOARD"), addr, 3.0) if isinstance(a, p.OffboardStream)]
+        acts = svc.core.receive(heartbeat("POSCTL"), addr, 4.0)  # it left OFFBOARD: ours again
+        assert p.OffboardStream(True) in acts
+        svc.execute(acts)
+        time.sleep(0.2)
+        assert svc.dds.counters["offboard_mode"] >= paused_at + 5 and svc.dds.counters["offboard_paused"] == 0
+        # standing off again, then a failure: the heartbeat is back before PX4 is asked for OFFBOARD
+        svc.execute(svc.core.receive(heartbeat("OFFBOARD"), addr, 5.0))
+        assert svc.core.standing_off
+        svc.core._begin()  # the machine's request to fly the vehicle, as its engagement returns it
+        svc.core._act([RequestControl()], 6.0)
+        acts = svc.core._end()
+        kinds = [type(a).__name__ for a in acts]
+        assert kinds.index("OffboardStream") < kinds.index("Send"), kinds
+        assert not svc.core.standing_off
+    finally:
+        svc._use_transport("mavlink")
+        svc.tlog.close()
+
+
 def test_a_crash_impact_does_not_overflow_the_simulator_messages(cfg):
     """A touchdown at 8 m/s stops within one 4 ms period: ~2000 m/s^2, beyond HIL_STATE_QUATERNION's int16 mG.
     Unclamped, packing raised struct.error and ended `sitl px4-sim` mid-test (seen as 'Connection refused')."""

@@ -301,6 +301,21 @@ class MotorDegraded(Event):
 
 
 @dataclass(frozen=True)
+class OffboardByAnother(Event):
+    """px4-dds: the vehicle is in OFFBOARD and we are not flying it: another controller is.  Our OffboardControlMode
+    (direct_actuator) heartbeat pauses while it lasts (PX4 would take it from the other's setpoints and fly on no
+    allocator) and comes back at our engagement."""
+
+    name: ClassVar[str] = "offboard_by_another"
+    started: bool  # False: the vehicle left OFFBOARD (or we engaged): the heartbeat streams again
+
+    def gcs_text(self):
+        if self.started:
+            return SEVERITY_WARNING, "Failsafe: OFFBOARD by another, DDS stream paused"
+        return None
+
+
+@dataclass(frozen=True)
 class DetectorPeak(Event):
     """A flight's margin to a false alarm: the model detector's highest CUSUM while it judged, against its
     threshold (detection.model.cusum_threshold_s); logged when the vehicle disarms and when the daemon stops."""

@@ -139,6 +139,7 @@ class Px4DdsTransport:
         self.counters = {"offboard_mode": 0, "motors": 0, "commands": 0, "received": 0, "bad_samples": 0}
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._paused = threading.Event()  # set: the heartbeat publishes nothing (set_offboard_heartbeat)
         self._heartbeat: threading.Thread | None = None
 
     # ---- writers -----------------------------------------------------------------------------
@@ -160,11 +161,22 @@ class Px4DdsTransport:
 
         def run() -> None:
             while not stop.is_set():
-                self.publish_offboard_mode()
+                if not self._paused.is_set():
+                    self.publish_offboard_mode()
                 stop.wait(self.offboard_period_s)
 
         self._heartbeat = threading.Thread(target=run, name="px4-dds-offboard", daemon=True)
         self._heartbeat.start()
+
+    def set_offboard_heartbeat(self, on: bool) -> None:
+        """Pause (another controller flies OFFBOARD) or resume the heartbeat; resumed, one goes out at once."""
+        if on:
+            self._paused.clear()
+            self.publish_offboard_mode()
+        else:
+            self._paused.set()
+        with self._lock:
+            self.counters["offboard_paused"] = int(not on)
 
     def publish_motors(self, controls: Sequence[float | None], timestamp_us: int = 0) -> ActuatorMotors:
         """ActuatorMotors with these commands (PX4 motor order, 0..1; None/NaN = stopped); returns what was sent.

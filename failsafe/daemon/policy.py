@@ -17,7 +17,9 @@ Like h11 or wsproto, the core owns no socket, task, timer, file or clock: the ca
   :meth:`DaemonCore.redesigned`;
 * :class:`PredictionTimer`: (re)arm the one-shot timer that calls :meth:`DaemonCore.prediction_due`
   (``after_s`` None: cancel it);
-* :class:`UseTransport`: the adapter's output transport changed (``"dds"``: open the DDS transport).
+* :class:`UseTransport`: the adapter's output transport changed (``"dds"``: open the DDS transport);
+* :class:`OffboardStream`: pause or resume the DDS transport's OffboardControlMode heartbeat (``px4-dds``: paused
+  while another controller flies the vehicle in OFFBOARD, so that PX4 does not take our direct_actuator mode).
 
 Time comes in with every call (``now_s``, monotonic seconds, for timeouts and the link's lateness);
 the one exception is :attr:`DaemonCore.clock`, an injected callable read when the first override
@@ -140,6 +142,11 @@ class UseTransport:
     transport: str  # the adapter's: "mavlink" (nothing to open) or "dds"
 
 
+@dataclass(frozen=True)
+class OffboardStream:
+    on: bool
+
+
 Address = tuple[str, int]
 
 
@@ -219,6 +226,7 @@ class DaemonCore:
         self._redesign_pending: float | None = None  # the loop delay a redesign is running for
         self._over_design = 0  # consecutive estimates above the design
         self._timer_armed = False  # a PredictionTimer is armed
+        self.standing_off = False  # px4-dds: another controller flies OFFBOARD, our OffboardControlMode paused
         self._out: list = []  # the actions of the call under way
         self._bundle: list[bytes] | None = None  # the frames of the machine batch under way (one datagram)
 
@@ -487,6 +495,7 @@ class DaemonCore:
             self._act(m.on_status(obj.armed, obj.companion, obj.mode, None, now_s), now_s)
             if was_armed and not obj.armed:
                 self._report_peak("disarmed", now_s)
+            self._stand_off(obj, now_s)
         elif isinstance(obj, Landed):
             # only the landed state: arming and the mode come from HEARTBEATs (and ACKs), never from
             # what the machine last knew (that may be its initial 'disarmed' when reordered HEARTBEATs were dropped)
@@ -520,6 +529,20 @@ class DaemonCore:
             self._on_detection(det, now_s)
         for d in self.detector.take_degraded():  # a warning: the autopilot still flies it as a quad
             self._act([ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)], now_s)
+
+    def _stand_off(self, status: Status, now_s: float) -> None:
+        """OFFBOARD while we monitor is another controller's (a GCS, an offboard node): PX4 takes the latest
+        OffboardControlMode of any source, so our direct_actuator heartbeat would take the attitude control from
+        it (measured: PX4 flew on no allocator and flipped).  The heartbeat pauses until it leaves OFFBOARD, or
+        until we engage (:meth:`_act_each`, RequestControl)."""
+        if self.adapter.transport != "dds":
+            return
+        other = status.companion and self.machine.phase is Phase.MONITORING
+        if other == self.standing_off:
+            return
+        self.standing_off = other
+        self._out.append(OffboardStream(not other))
+        self._act([ev.OffboardByAnother(other)], now_s)
 
     def _report_peak(self, why: str, now_s: float) -> None:
         """The model detector's highest CUSUM since the last report (a flight's margin to a false alarm)."""
@@ -661,6 +684,10 @@ class DaemonCore:
                     self._log("first_override", answers_sample_time_s=a.time_usec * 1e-6, controls=[round(c, 4) for c in a.controls],
                               engage_latency_ms=None if lat is None else round(lat, 3), since_exec_ms=since_exec)  # fmt: skip
             elif isinstance(a, RequestControl):
+                if self.standing_off:  # our engagement: the heartbeat again, before PX4 is asked for OFFBOARD
+                    self.standing_off = False
+                    self._out.append(OffboardStream(True))
+                    self._log("offboard_stream_resumed", reason="engaging while another controller had OFFBOARD")
                 if not overridden and self.last_override is not None:
                     self._output(self.last_override, now_s, into=self._bundle)
                     overridden = True

@@ -121,6 +121,9 @@ class FailsafeService:
                 self._arm_prediction(a.after_s)
             elif isinstance(a, p.UseTransport):
                 self._use_transport(a.transport)
+            elif isinstance(a, p.OffboardStream):
+                if self.dds is not None:
+                    self.dds.set_offboard_heartbeat(a.on)
             else:  # a Redesign is carried out by the link-delay task that asked for it
                 raise TypeError(f"action {a!r} cannot be carried out here")
 
