@@ -338,29 +338,6 @@ def test_a_crash_impact_does_not_overflow_the_simulator_messages(cfg):
             assert msg.pack(enc)
 
 
-@pytest.mark.parametrize(
-    "req, match",
-    [
-        ({"realtime": "yes"}, r"realtime = 'yes' \(allowed: true or false\)"),
-        ({"realtime": True, "lockstep_wait_s": 0}, r"lockstep_wait_s = 0 \(allowed: > 0 \.\. 10 s\)"),
-        ({"realtime": True, "lockstep_wait_s": True}, r"lockstep_wait_s = True \(allowed"),
-        ({"realtime": True, "lockstep_wait_s": "long"}, r"lockstep_wait_s = 'long' \(allowed"),
-    ],
-)
-def test_the_pace_request_sets_the_lockstep_wait_and_names_a_bad_field(cfg, req, match):
-    import re
-
-    from sitl.backends.px4_hil import _control, _Io
-
-    core, io = core_for(cfg), _Io()
-    io.lockstep_wait_s = cfg.rates.lockstep_wait_s
-    assert re.search(match, _control(core, io, {"cmd": "pace", **req})["error"])
-    assert io.lockstep_wait_s == cfg.rates.lockstep_wait_s  # nothing changed
-    rep = _control(core, io, {"cmd": "pace", "realtime": False, "lockstep_wait_s": 0.05})
-    assert rep["ok"] and rep["lockstep_wait_s"] == 0.05 and io.lockstep_wait_s == 0.05 and not io.realtime
-    assert _control(core, io, {"cmd": "pace", "realtime": True})["lockstep_wait_s"] == 0.05  # kept until changed
-
-
 def test_a_closed_dds_transport_frees_its_domain_while_still_referenced():
     """A real Cyclone participant on loopback (no PX4): after close() another transport starts on the same
     domain id in this process, although the first object is still alive (a failed test's traceback keeps its

@@ -282,10 +282,6 @@ class _Io:
         # real-time pacing (control port "pace"): each step also waits for its sensor period of wall time,
         # as a real vehicle runs, for a real-time companion (the failsafe daemon) beside PX4
         self.realtime = False
-        # how long a step waits for PX4's outputs (wall s; [rates] lockstep_wait_s until a "pace" request says
-        # otherwise): longer while PX4 flies the vehicle itself, so that a loaded machine slows the simulation
-        # instead of holding PX4's outputs stale, an extra control delay no vehicle has
-        self.lockstep_wait_s: float | None = None
 
 
 def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
@@ -300,11 +296,8 @@ def _control(core: Px4Physics, io: _Io, req: dict) -> dict:
         rt = req.get("realtime")
         if not isinstance(rt, bool):
             return {"error": f"realtime = {rt!r} (allowed: true or false)"}
-        wait = req.get("lockstep_wait_s", io.lockstep_wait_s)
-        if isinstance(wait, bool) or not isinstance(wait, (int, float)) or not 0.0 < wait <= 10.0:
-            return {"error": f"lockstep_wait_s = {wait!r} (allowed: > 0 .. 10 s)"}
-        io.realtime, io.lockstep_wait_s = rt, float(wait)
-        return {"ok": True, "realtime": rt, "lockstep_wait_s": io.lockstep_wait_s, "sim_time_s": core.t_s}
+        io.realtime = rt
+        return {"ok": True, "realtime": rt, "sim_time_s": core.t_s}
     if cmd == "truth_log":
         since = req.get("since_sim_s", 0.0)
         if not isinstance(since, (int, float)):
@@ -335,7 +328,7 @@ def _serve(core: Px4Physics, opts: backend_io.ServeOptions, lsock, ctrl, stop) -
     mav.robust_parsing = True
     conn = None
     period_s = 1.0 / core.px4.rates.sensor_rate_hz
-    io.lockstep_wait_s = core.px4.rates.lockstep_wait_s
+    timeout_s = core.px4.rates.lockstep_wait_s
     core.counters.update(late_steps=0, bad_messages=0)
 
     def drain() -> None:
@@ -421,7 +414,7 @@ def _serve(core: Px4Physics, opts: backend_io.ServeOptions, lsock, ctrl, stop) -
                 io.truth.append((round(core.t_s, 3), pos, round(tilt_deg(x[X_QUAT : X_QUAT + 4]), 2), quat))
             # wait for PX4's outputs of this step (lockstep), or pace in real time until its first outputs
             before = io.received
-            deadline = time.monotonic() + io.lockstep_wait_s if got_first else None
+            deadline = time.monotonic() + timeout_s if got_first else None
             if not got_first:
                 next_wall += period_s
             while not stop:

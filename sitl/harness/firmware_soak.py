@@ -31,7 +31,6 @@ from failsafe.model.rotation import tilt_deg
 VMAX_XY_M_S = 8.0  # m/s, the dashes' top speed: both autopilots' configured limit is above it (WPNAV_SPEED / MPC_XY_VEL_MAX)
 CLIMB_M_S, DROP_M_S = 3.0, 2.0  # m/s, the vertical segments (issue 20: "3 m/s climbs and drops"; PX4's MPC_Z_VEL_MAX_DN)
 HEIGHT_RANGE_M = (5.0, 18.0)  # m above the rest height: a climb below, a drop above, either between
-PX4_LOCKSTEP_WAIT_S = 0.2  # s wall: see run_px4
 
 
 @dataclass(frozen=True)
@@ -333,12 +332,7 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
         tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
         (port,) = free_udp_ports(1)
         add_companion_link(px4, port)
-        # PX4 flies itself throughout (the daemon only watches): a step waits up to 0.2 s for its outputs.  With the
-        # default 4 ms (for OFFBOARD direct_actuator, where PX4 answers only the DDS commands' steps) a loaded machine
-        # held PX4's outputs for 126-744 steps a flight and PX4 flipped in 8 m/s reversals (3 of 4 flights); with
-        # 50 ms beside a busy machine 158 steps were late in one flight, and it flipped; a strict wait (2 s) stalls:
-        # PX4 leaves a step unanswered now and then (12 in 42 s of sim), and MAVSDK's LAND command timed out
-        px4.sim_request({"cmd": "pace", "realtime": True, "lockstep_wait_s": PX4_LOCKSTEP_WAIT_S})
+        px4.sim_request({"cmd": "pace", "realtime": True})
         log(f"PX4 v1.16.1 instance {px4.instance}, simulator in real time; logs in {px4.work_dir}")
         for plan in plans:
             try:
