@@ -385,20 +385,29 @@ def summarise(rows: list[dict], autopilot: str, seed: int) -> dict:
 
 
 def plot(report: dict, path: Path) -> None:
+    """Each flight's margins: the peak CUSUM against its threshold (it engages at 1), and the highest one-sample lost
+    thrust against the CUSUM's drift (below 1 the CUSUM never rises)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = [r for r in report["rows"] if "error" not in r and r["peak_fraction_of_threshold"] is not None]
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.bar([r["flight"] for r in rows], [r["peak_fraction_of_threshold"] for r in rows], color="tab:blue")
-    ax.axhline(1.0, color="tab:red", label="threshold (engages)")
-    ax.axhline(0.5, color="tab:orange", ls="--", label="half the threshold")
-    ax.set_xlabel("flight")
-    ax.set_ylabel("peak CUSUM / threshold")
-    ax.set_title(f"{report['autopilot']}: {report['flights_flown']} healthy flights, {report['engagements']} engagements")
-    ax.legend(loc="upper right")
+    flights = [r["flight"] for r in rows]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6))
+    a1.bar(flights, [r["peak_fraction_of_threshold"] for r in rows], color="tab:blue")
+    a1.axhline(1.0, color="tab:red", label="threshold: engages")
+    a1.axhline(0.5, color="tab:orange", ls="--", label="half the threshold")
+    a1.set_ylim(0.0, 1.1)
+    a1.set_ylabel("peak CUSUM / threshold")
+    a2.bar(flights, [r["peak_lost_fraction"] / r["drift"] for r in rows], color="tab:green")
+    a2.axhline(1.0, color="tab:red", label="the drift: the CUSUM rises above it")
+    a2.set_ylim(0.0, max(1.1, max((r["peak_lost_fraction"] / r["drift"] for r in rows), default=0.0) * 1.1))
+    a2.set_ylabel("peak one-sample lost thrust / drift")
+    for ax in (a1, a2):
+        ax.set_xlabel("flight")
+        ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"{report['autopilot']}: {report['flights_flown']} healthy flights, {report['engagements']} engagements")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
