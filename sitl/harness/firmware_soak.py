@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import signal
 import sys
 import threading
 import time
@@ -440,6 +441,9 @@ def cmd_firmware_soak(args) -> int:
         return 2
     threshold_s = load_settings(data_file("failsafe", config)).detection.model.cusum_threshold_s
     plans = [draw_plan(args.seed, k) for k in range(1, args.flights + 1)]
+    # SIGTERM unwinds as Ctrl-C does, so the firmware, its agent and the daemon are stopped (killed by a SIGTERM to
+    # this process, PX4 and its agent ran on: the next boot failed on PX4's work queue)
+    signal.signal(signal.SIGTERM, lambda signum, _frame: sys.exit(128 + signum))
     work = Path(args.work_dir) if args.work_dir else None
     t0 = time.monotonic()
     runner = run_ardupilot if args.autopilot == "ardupilot" else run_px4
