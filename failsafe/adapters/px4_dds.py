@@ -23,7 +23,10 @@ DDS transport (:class:`failsafe.daemon.dds.Px4DdsTransport`); everything else st
   machine's ``engaging`` event names them) go as NaN: PX4 outputs its disarmed value, the motor stops
   (a 0.0 would be the armed idle output);
 * ``OffboardControlMode{direct_actuator}`` streams from the transport's opening (daemon start) at
-  ``px4_dds.offboard_rate_hz`` (> 2 Hz), so PX4 may enter OFFBOARD at once when a failure comes;
+  ``px4_dds.offboard_rate_hz`` (> 2 Hz), so PX4 may enter OFFBOARD at once when a failure comes; it pauses
+  while another controller flies the vehicle in OFFBOARD (PX4 takes the latest OffboardControlMode of any
+  source: ours put a healthy PX4 on outputs it makes only on ActuatorMotors, and it flipped), and streams again
+  at the engagement (:meth:`failsafe.daemon.policy.DaemonCore._stand_off`);
 * the attitude while engaged (``px4_dds.engaged_attitude = "gyro"``): PX4's HIGHRES_IMU gyros integrated
   from PX4's own attitude at the engagement (:mod:`failsafe.core.gyro_attitude`), in place of ATTITUDE_QUATERNION's
   quaternion (its rates are kept).  Measured on PX4 v1.16.1: EKF2 under-estimates the tilt by up to 20 deg
