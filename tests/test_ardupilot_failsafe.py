@@ -12,6 +12,7 @@ Needs the binary: ``$ARDUPILOT_SITL`` or ``<repo>/../shared/ardupilot/bin/arduco
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import pytest
@@ -84,16 +85,17 @@ def test_a_chipped_propeller_is_reported_weak_and_never_engaged_on_real_arducopt
 
 
 def test_a_hard_healthy_flight_in_gusts_never_engages_and_keeps_its_margin_on_real_arducopter(vehicle):
-    """Issue 20's real-firmware false-alarm flights, one of `sitl firmware-soak`'s (seed 2026, flight 2: 2.3 m/s gusts,
-    7 m/s dashes reversed at speed, hard stops, climbs and drops): the daemon watches from the take-off to the disarm
-    and never detects or engages; its own detector_peak stays below half the threshold."""
+    """Issue 20's real-firmware false-alarm flights, one of `sitl firmware-soak`'s (seed 2026, flight 2: 2.3 m/s gusts;
+    its 6.8 m/s dash, reversed at speed, and the stop, to keep the suite short): the daemon watches from the take-off
+    to the disarm and never detects or engages; its own detector_peak stays below half the threshold."""
     from failsafe.core.settings import load_settings
     from sitl.harness.ardupilot_flights import DAEMON_CONFIG
     from sitl.harness.firmware_soak import draw_plan, fly_ardupilot
 
     sitl, gcs = vehicle
     threshold_s = load_settings(DAEMON_CONFIG).detection.model.cusum_threshold_s
-    r = fly_ardupilot(sitl, gcs, draw_plan(2026, 2), threshold_s)
+    plan = draw_plan(2026, 2)
+    r = fly_ardupilot(sitl, gcs, dataclasses.replace(plan, segments=plan.segments[3:5] + plan.segments[-1:]), threshold_s)
     FIGURES.append(r)
     assert r["engagements"] == 0 and r["detections"] == [] and r["motor_degraded"] == [], r
     assert r["touchdown"] == "landed" and r["max_speed_m_s"] > 5.0, r

@@ -323,6 +323,36 @@ def test_the_offboard_heartbeat_stands_off_while_another_controller_flies_offboa
         svc.tlog.close()
 
 
+def test_an_unanswered_ekf2_delay_max_request_is_sent_again_each_second_until_px4_answers():
+    """px4-dds: the daemon asks PX4 for EKF2_DELAY_MAX once with its stream requests; a CI run lost that one answer
+    and the check never ran.  The policy asks again at each second's check until the PARAM_VALUE comes, then stops."""
+    from failsafe.control.controllers import load_gains
+    from failsafe.daemon import policy as p
+    from failsafe.mavlink import dialect, new_encoder, new_parser, parse_datagram
+    from failsafe.model.airframe import load_airframe
+
+    s = _dds_settings()
+    core = p.DaemonCore(s, load_airframe(s.path(s.airframe)), load_gains(s.control.controller, s.path(s.control.gains)),
+                        now_s=0.0, connect="udpin://127.0.0.1:14540")  # fmt: skip
+    enc, addr = new_encoder(1, 1), ("127.0.0.1", 14580)
+
+    def asked(acts) -> list[str]:
+        frames = b"".join(f for a in acts if isinstance(a, p.Send) for f in a.frames)
+        return [m.param_id for m in parse_datagram(new_parser(), frames).messages if m.get_type() == "PARAM_REQUEST_READ"]
+
+    core.start(0.0)
+    hb = dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_PX4, 0, 0, 3, 3).pack(enc)
+    assert asked(core.receive(hb, addr, 0.5)) == ["EKF2_DELAY_MAX"]  # with the stream requests
+    for t in (1.5, 2.5, 3.5):  # lost: asked again at each check
+        core.receive(hb, addr, t - 0.1)
+        assert asked(core.blind_check(t)) == ["EKF2_DELAY_MAX"], t
+    acts = core.receive(dialect.MAVLink_param_value_message(b"EKF2_DELAY_MAX", 100.0, dialect.MAV_PARAM_TYPE_REAL32, 1, 0).pack(enc),
+                        addr, 3.7)  # fmt: skip
+    assert [a.name for a in acts if isinstance(a, p.Log)] == ["vehicle_config_checked"]
+    core.receive(hb, addr, 4.4)
+    assert asked(core.blind_check(4.5)) == [] and core.counters["requests_again"] == 3
+
+
 def test_a_crash_impact_does_not_overflow_the_simulator_messages(cfg):
     """A touchdown at 8 m/s stops within one 4 ms period: ~2000 m/s^2, beyond HIL_STATE_QUATERNION's int16 mG.
     Unclamped, packing raised struct.error and ended `sitl px4-sim` mid-test (seen as 'Connection refused')."""

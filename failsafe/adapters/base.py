@@ -63,6 +63,10 @@ class Adapter(ABC):
         """Events for a PARAM_VALUE the adapter asked for (a vehicle setting that would defeat the landing)."""
         return []
 
+    def pending_requests(self, codec) -> list[bytes]:
+        """Frames of the requests in :meth:`stream_requests` whose answer has not come (asked again each second)."""
+        return []
+
     @abstractmethod
     def refuses(self, autopilot: int, flight_sw_version: int) -> str | None:
         """Why this vehicle cannot take the daemon's commands through this adapter, or None."""

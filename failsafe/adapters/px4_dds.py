@@ -80,6 +80,7 @@ class Px4DdsAdapter(Adapter):
         self.sent = 0
         self.gyro: gyro_attitude.GyroAttitude | None = None  # the gyro-integrated attitude (engaged_attitude = "gyro")
         self.counters: Counter[str] = Counter()
+        self.delay_max_heard = False  # PX4's EKF2_DELAY_MAX answered (on_param): asked again each second until it is
 
     def on_event(self, event: Event) -> None:
         if isinstance(event, Engaging):
@@ -156,6 +157,7 @@ class Px4DdsAdapter(Adapter):
         diverge (PX4 PR #28751; measured here: the SITL's 200 ms in the 8-9 rad/s spin crashed every landing)."""
         if name != "EKF2_DELAY_MAX" or not math.isfinite(value):
             return []
+        self.delay_max_heard = True
         c = self.cfg
         phase = c.spin_rate_rad_s * value * 1e-3
         if phase <= c.max_predictor_phase_rad:
@@ -163,6 +165,10 @@ class Px4DdsAdapter(Adapter):
         most = c.max_predictor_phase_rad / c.spin_rate_rad_s * 1e3
         text = f"EKF2_DELAY_MAX {value:.0f} ms too long for a {c.spin_rate_rad_s:g} rad/s spin: set <= {most:.0f} ms"
         return [VehicleConfigWarning(name, value, round(phase, 3), round(most, 1), text)]
+
+    def pending_requests(self, codec) -> list[bytes]:
+        """EKF2_DELAY_MAX until PX4 has answered (one request lost, and the check never ran: seen in a CI run)."""
+        return [] if self.delay_max_heard else [codec.param_request("EKF2_DELAY_MAX")]
 
     def motor_values(self, controls) -> list[float]:
         """ActuatorMotors values for the core's controls (fractions of full rotor speed), NaN = stopped."""

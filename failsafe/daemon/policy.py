@@ -69,6 +69,7 @@ from failsafe.model.airframe import Airframe
 
 HIGHRES_FRESH_S = 0.5  # wall: while HIGHRES_IMU arrives this often, it closes each sample
 PEER_HOLD_S = 2.0  # wall: the vehicle's address changes only after it has been silent this long
+REQUESTS_AGAIN_MAX = 30  # an unanswered request of the adapter's is sent again each second, this many times at most
 STATS_PERIOD_S = 10.0  # wall: how often the counters are logged (when they changed), and handler errors at most
 BLIND_AFTER_S = 5.0  # wall: no vehicle (or no ESC telemetry) for this long is worth a warning (assumed: 5 telemetry periods of a slow 1 Hz link)
 BLIND_REPEAT_S = 30.0  # wall: and it is repeated this often while it lasts
@@ -316,6 +317,15 @@ class DaemonCore:
         for name, silent in (("no_vehicle", vehicle_silent_s), ("no_esc_telemetry", esc_silent_s)):
             if silent < BLIND_AFTER_S and self.blind_warned.pop(name, None) is not None:
                 self._log(f"{name}_cleared")
+        if (
+            self.counters["stream_requests"]
+            and vehicle_silent_s < BLIND_AFTER_S
+            and self.counters["requests_again"] < REQUESTS_AGAIN_MAX
+        ):
+            again = self.adapter.pending_requests(self.codec)  # a request whose answer was lost (UDP)
+            if again:
+                self.counters["requests_again"] += 1
+                self._send_all(again)
         return self._end()
 
     def dds_publishers(self, others: dict[str, int], now_s: float) -> list:
