@@ -323,6 +323,33 @@ def test_the_offboard_heartbeat_stands_off_while_another_controller_flies_offboa
         svc.tlog.close()
 
 
+def test_a_daemon_restarted_mid_landing_keeps_its_own_offboard_heartbeat():
+    """The stand-off above must not take a restarted daemon's own OFFBOARD for another controller's: with a state
+    file (``resume``) the OFFBOARD HEARTBEATs before its engagement are ours, and the heartbeat goes on (PX4 would
+    leave OFFBOARD after COM_OF_LOSS_T without it); once the vehicle has left OFFBOARD the rule is the usual one."""
+    from failsafe.control.controllers import load_gains
+    from failsafe.daemon import policy as p
+    from failsafe.mavlink import PX4_MAIN_MODE, dialect, new_encoder, px4_custom_mode
+    from failsafe.model.airframe import load_airframe
+
+    s = _dds_settings()
+    enc, addr = new_encoder(1, 1), ("127.0.0.1", 14580)
+    armed = dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+    def heartbeat(main: str) -> bytes:
+        return dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_PX4, armed,
+                                                 px4_custom_mode(PX4_MAIN_MODE[main], 0), 3, 3).pack(enc)  # fmt: skip
+
+    core = p.DaemonCore(s, load_airframe(s.path(s.airframe)), load_gains(s.control.controller, s.path(s.control.gains)),
+                        now_s=0.0, connect="udpin://127.0.0.1:14540", resume={"peer": list(addr)})  # fmt: skip
+    core.start(0.0)
+    for t in (0.1, 0.2, 0.3):
+        assert not [a for a in core.receive(heartbeat("OFFBOARD"), addr, t) if isinstance(a, p.OffboardStream)]
+    assert not core.standing_off
+    core.receive(heartbeat("POSCTL"), addr, 0.4)  # it left OFFBOARD: from here an OFFBOARD is another's
+    assert p.OffboardStream(False) in core.receive(heartbeat("OFFBOARD"), addr, 0.5)
+
+
 def test_an_unanswered_ekf2_delay_max_request_is_sent_again_each_second_until_px4_answers():
     """px4-dds: the daemon asks PX4 for EKF2_DELAY_MAX once with its stream requests; a CI run lost that one answer
     and the check never ran.  The policy asks again at each second's check until the PARAM_VALUE comes, then stops."""

@@ -228,6 +228,8 @@ class DaemonCore:
         self._over_design = 0  # consecutive estimates above the design
         self._timer_armed = False  # a PredictionTimer is armed
         self.standing_off = False  # px4-dds: another controller flies OFFBOARD, our OffboardControlMode paused
+        # restarted mid-landing (a state file): an OFFBOARD seen before we engage again is ours, not another's
+        self.resumed_landing = resume is not None
         self._out: list = []  # the actions of the call under way
         self._bundle: list[bytes] | None = None  # the frames of the machine batch under way (one datagram)
 
@@ -547,6 +549,9 @@ class DaemonCore:
         until we engage (:meth:`_act_each`, RequestControl)."""
         if self.adapter.transport != "dds":
             return
+        if self.resumed_landing:  # our own OFFBOARD from before the restart: the heartbeat holds it until we engage
+            self.resumed_landing = status.companion
+            return
         other = status.companion and self.machine.phase is Phase.MONITORING
         if other == self.standing_off:
             return
@@ -694,6 +699,7 @@ class DaemonCore:
                     self._log("first_override", answers_sample_time_s=a.time_usec * 1e-6, controls=[round(c, 4) for c in a.controls],
                               engage_latency_ms=None if lat is None else round(lat, 3), since_exec_ms=since_exec)  # fmt: skip
             elif isinstance(a, RequestControl):
+                self.resumed_landing = False
                 if self.standing_off:  # our engagement: the heartbeat again, before PX4 is asked for OFFBOARD
                     self.standing_off = False
                     self._out.append(OffboardStream(True))
