@@ -28,7 +28,7 @@ from failsafe.model.resources import resolve
 from failsafe.model.specs import ConfigError, spec
 from sitl.model.config import SitlConfig, load_sitl_config
 from sitl.model.failures import MOTOR_OFF, apply_health
-from sitl.model.physics import H_SCALE, X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
 from sitl.model.sensors import MeanAcceleration
 from sitl.model.start import resting_state
 from sitl.model.touchdown import AirborneTracker, Ground, Touchdown
@@ -112,8 +112,7 @@ class ExternalPhysics:
         self._apply_health()
 
     def _apply_health(self) -> None:
-        apply_health(self.plant, [MOTOR_OFF if f else None for f in self.failed])
-        self.plant.health[:, H_SCALE] *= self.thrust_scale
+        apply_health(self.plant, [MOTOR_OFF if f else None for f in self.failed], thrust_scale=self.thrust_scale)
 
     def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
         """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on; with ``gust_seed``

@@ -41,17 +41,20 @@ def motor_health(kind: str | None, w_max_rad_s: float, unloaded_speed_ratio: flo
     raise ValueError(f"failure kind = {kind!r} is not known (allowed: None, {', '.join(FAILURE_KINDS)})")
 
 
-def apply_health(plant: Plant, kinds: Sequence[str | None], unloaded_speed_ratio: float = 1.0) -> None:
-    """Set ``plant.health`` for the failure kind of each motor (index i = motor i+1; None: healthy).
+def apply_health(plant: Plant, kinds: Sequence[str | None], unloaded_speed_ratio: float = 1.0,
+                 thrust_scale: Sequence[float] = (1.0,) * N_MOTORS) -> None:  # fmt: skip
+    """Set ``plant.health`` for the failure kind of each motor (index i = motor i+1; None: healthy), each
+    motor's aerodynamic scale times ``thrust_scale`` (a chipped propeller or a weak motor: < 1).
     A lag-free airframe's rotors follow their limit at once."""
-    if len(kinds) != N_MOTORS:
-        raise ValueError(f"kinds has {len(kinds)} entries (allowed: {N_MOTORS}, one per motor)")
+    if len(kinds) != N_MOTORS or len(thrust_scale) != N_MOTORS:
+        raise ValueError(f"kinds has {len(kinds)} entries, thrust_scale {len(thrust_scale)} (allowed: {N_MOTORS}, one per motor)")
     if not unloaded_speed_ratio >= 1.0:
         raise ValueError(f"unloaded_speed_ratio = {unloaded_speed_ratio!r} is out of range (allowed: >= 1)")
     h = plant.health
     w_max = plant.airframe.motor_speed_max_rad_s
-    for i, kind in enumerate(kinds):
-        h[i, H_SCALE], h[i, H_LIMIT] = motor_health(kind, w_max, unloaded_speed_ratio)
+    for i, (kind, scale) in enumerate(zip(kinds, thrust_scale)):
+        aero, h[i, H_LIMIT] = motor_health(kind, w_max, unloaded_speed_ratio)
+        h[i, H_SCALE] = aero * scale
     if plant.airframe.motor_lag_free:
         x = plant.x
         for i in range(N_MOTORS):

@@ -35,7 +35,7 @@ from failsafe.model.units import RAD_S_TO_RPM
 from sitl.model import geodesy
 from sitl.model.config import SitlConfig
 from sitl.model.failures import MOTOR_OFF, PROPELLER_LOSS, apply_health, motor_speed_commands
-from sitl.model.physics import H_SCALE, X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
+from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant
 from sitl.model.sensors import MeanAcceleration, NoiseLayout, WhiteNoise, specific_force_frd
 from sitl.model.start import flying_state, rest_down_m, resting_state
 from sitl.model.touchdown import (
@@ -513,8 +513,7 @@ class Vehicle:
         return tuple(float(self.params[f"SIM_MOT{n}_THRUST"]) for n in range(1, 5))
 
     def _apply_health(self) -> None:
-        apply_health(self.plant, self.failed, self.cfg.esc.unloaded_speed_ratio)
-        self.plant.health[:, H_SCALE] *= self.thrust_scales()
+        apply_health(self.plant, self.failed, self.cfg.esc.unloaded_speed_ratio, self.thrust_scales())
 
     def _update_esc(self) -> None:
         """The ESCs' true state now, then what their telemetry reports (telemetry_latency_s old)."""
@@ -523,6 +522,7 @@ class Vehicle:
         x = self.plant.x
         online = 0
         flags = [0] * 4
+        scales = self.thrust_scales()
         for i, f in enumerate(self.failed):
             w = float(x[X_MOTOR + i])
             if f == MOTOR_OFF:
@@ -532,7 +532,7 @@ class Vehicle:
                 continue
             self._esc_rpm_true[i] = w * RAD_S_TO_RPM
             online |= 1 << i
-            scale = 0.0 if f == PROPELLER_LOSS else float(self.params[f"SIM_MOT{i + 1}_THRUST"])
+            scale = 0.0 if f == PROPELLER_LOSS else scales[i]
             shaft_w = scale * kq * w**3
             self._esc_current_true[i] = e.idle_current_a + shaft_w / (e.battery_voltage_v * e.efficiency)
         for i in range(4):
