@@ -111,20 +111,17 @@ class TruthWatch:
     def __init__(self, home_down_m: float):
         self.home_down_m = home_down_m
         self.max_speed_m_s = self.max_tilt_deg = self.max_climb_m_s = self.max_sink_m_s = 0.0
-        self.min_height_m, self.max_height_m = math.inf, -math.inf
-        self.samples = 0
+        self.min_height_m, self.max_height_m = math.inf, -math.inf  # during the manoeuvre's segments
 
-    def add(self, st: dict) -> float:
-        """One truth sample; its height above the rest height (m)."""
+    def add(self, st: dict, *, manoeuvring: bool = False) -> float:
+        """One truth sample (``manoeuvring``: one of the segments'); its height above the rest height (m)."""
         v = st["vel_ned_m_s"]
         h = self.home_down_m - st["pos_ned_m"][2]
-        self.samples += 1
         self.max_speed_m_s = max(self.max_speed_m_s, math.hypot(v[0], v[1]))
         self.max_climb_m_s, self.max_sink_m_s = max(self.max_climb_m_s, -v[2]), max(self.max_sink_m_s, v[2])
         self.max_tilt_deg = max(self.max_tilt_deg, tilt_deg(st["quat_wxyz"]))
-        if h > 1.0:
-            self.min_height_m = min(self.min_height_m, h)
-        self.max_height_m = max(self.max_height_m, h)
+        if manoeuvring:
+            self.min_height_m, self.max_height_m = min(self.min_height_m, h), max(self.max_height_m, h)
         return h
 
     def figures(self) -> dict:
@@ -132,24 +129,14 @@ class TruthWatch:
                                                          "min_height_m", "max_height_m")}  # fmt: skip
 
 
-def fly_segments(plan: FlightPlan, truth, send_velocity, watch: TruthWatch, *, accel_m_s2: float | None,
-                 period_s: float = 0.1) -> None:  # fmt: skip
+def fly_segments(plan: FlightPlan, truth, send_velocity, watch: TruthWatch, *, period_s: float = 0.1) -> None:
     """Stream each segment's velocity every ``period_s`` of wall time (the autopilots drop a velocity target
-    that is not renewed), its vertical part from the height of the moment; ``accel_m_s2``: the setpoint slews
-    at that rate (None: steps)."""
-    sp = np.zeros(3)
+    that is not renewed), its vertical part from the height of the moment."""
     for vn, ve, seconds, kind in plan.segments:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            h = watch.add(truth())
-            target = np.array((vn, ve, vertical_m_s(kind, h)))
-            if accel_m_s2 is None:
-                sp = target
-            else:
-                step = target - sp
-                n = float(np.linalg.norm(step))
-                sp = target if n <= accel_m_s2 * period_s else sp + step * (accel_m_s2 * period_s / n)
-            send_velocity(*(float(v) for v in sp))
+            h = watch.add(truth(), manoeuvring=True)
+            send_velocity(vn, ve, vertical_m_s(kind, h))
             time.sleep(period_s)
 
 
@@ -168,7 +155,7 @@ def _wait_truth(truth, watch: TruthWatch, done, timeout_s: float, what: str, err
 # ---- ArduCopter -----------------------------------------------------------------------------------------------
 
 
-def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, accel_m_s2: float | None = None, log=print) -> dict:
+def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float) -> dict:
     """One healthy flight on the booted ArduCopter (``sitl`` :class:`sitl.harness.ardupilot.ArduPilotSitl`, ``gcs``
     its :class:`sitl.harness.ardupilot_gcs.Gcs`): the daemon from before the take-off to after the disarm."""
     from sitl.harness.ardupilot import ArduPilotError
@@ -191,7 +178,7 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, accel_m_s2
             gcs.send("set_position_target_local_ned_send", 0, gcs.target_system, 1, mav.MAV_FRAME_LOCAL_NED,
                      0b0000_1111_1100_0111, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)  # fmt: skip
 
-        fly_segments(plan, sitl.truth, velocity, watch, accel_m_s2=accel_m_s2)
+        fly_segments(plan, sitl.truth, velocity, watch)
         gcs.set_mode("LAND")
         td = _wait_truth(sitl.truth, watch, lambda st: len(st["touchdowns"]) > n_td, 90.0, "LAND's touchdown", ArduPilotError)
         disarm = "auto"
@@ -212,12 +199,14 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, accel_m_s2
 
 
 def run_ardupilot(binary: Path, plans: list[FlightPlan], threshold_s: float, *, work_dir: Path | None = None,
-                  accel_m_s2: float | None = None, log=print) -> list[dict]:  # fmt: skip
+                  plant_airframe: Path | None = None, log=print) -> list[dict]:  # fmt: skip
     from sitl.harness.ardupilot import SCRIPT, ArduPilotError, ArduPilotSitl
     from sitl.harness.ardupilot_flights import FAILSAFE_PARAMS
     from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
 
-    sitl = ArduPilotSitl(binary, work_dir=work_dir, speedup=4.0, params=FAILSAFE_PARAMS, scripts=(SCRIPT,))
+    backend_args = () if plant_airframe is None else ("--airframe", str(Path(plant_airframe).resolve()))
+    sitl = ArduPilotSitl(binary, work_dir=work_dir, speedup=4.0, params=FAILSAFE_PARAMS, scripts=(SCRIPT,),
+                         backend_args=backend_args)  # fmt: skip
     gcs = None
     rows = []
     try:
@@ -227,7 +216,7 @@ def run_ardupilot(binary: Path, plans: list[FlightPlan], threshold_s: float, *, 
         gcs.set_param("SIM_SPEEDUP", 1)  # the daemon and the script run on the wall clock
         for plan in plans:
             try:
-                rows.append(fly_ardupilot(sitl, gcs, plan, threshold_s, accel_m_s2=accel_m_s2, log=log))
+                rows.append(fly_ardupilot(sitl, gcs, plan, threshold_s))
             except ArduPilotError as exc:
                 rows.append({"flight": plan.index, "autopilot": "ardupilot", "error": str(exc)})
             log(_line(rows[-1]))
@@ -254,8 +243,7 @@ class _Loop:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
 
 
-def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold_s: float, *,
-            accel_m_s2: float | None = None, log=print) -> dict:  # fmt: skip
+def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold_s: float) -> dict:
     """One healthy flight on the booted PX4 (``px4`` :class:`sitl.harness.px4.Px4Sitl`; MAVSDK's telemetry,
     action and offboard plugins driven through ``run``), the px4-dds daemon on the companion link ``port``."""
     from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
@@ -281,8 +269,7 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
         run(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
         run(offboard.start())
         try:
-            fly_segments(plan, truth, lambda vn, ve, vd: run(offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))),
-                         watch, accel_m_s2=accel_m_s2)  # fmt: skip
+            fly_segments(plan, truth, lambda vn, ve, vd: run(offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, 0.0))), watch)
         finally:
             run(offboard.stop())
         run(act.land())
@@ -310,8 +297,8 @@ def fly_px4(px4, run, tel, act, offboard, port: int, plan: FlightPlan, threshold
     return out
 
 
-def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_dir: Path | None = None, params=None,
-            accel_m_s2: float | None = None, log=print) -> list[dict]:  # fmt: skip
+def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_dir: Path | None = None,
+            plant_airframe: Path | None = None, log=print) -> list[dict]:  # fmt: skip
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError
@@ -322,7 +309,8 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
 
     run = _Loop()
     rows = []
-    with Px4Sitl(px4_dir, agent=True, work_dir=work_dir, params=params) as px4:
+    sim_args = () if plant_airframe is None else ("--airframe", str(Path(plant_airframe).resolve()))
+    with Px4Sitl(px4_dir, agent=True, work_dir=work_dir, sim_args=sim_args) as px4:
 
         async def connect():
             drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
@@ -337,7 +325,7 @@ def run_px4(px4_dir: Path, plans: list[FlightPlan], threshold_s: float, *, work_
         log(f"PX4 v1.16.1 instance {px4.instance}, simulator in real time; logs in {px4.work_dir}")
         for plan in plans:
             try:
-                rows.append(fly_px4(px4, run, tel, act, off, port, plan, threshold_s, accel_m_s2=accel_m_s2, log=log))
+                rows.append(fly_px4(px4, run, tel, act, off, port, plan, threshold_s))
             except (Px4Error, TimeoutError, ActionError, OffboardError) as exc:
                 rows.append({"flight": plan.index, "autopilot": "px4", "error": repr(exc)})
             log(_line(rows[-1]))
@@ -422,9 +410,6 @@ def cmd_firmware_soak(args) -> int:
     if not 1 <= args.flights <= 200:
         print(f"error: --flights {args.flights} out of range (allowed: 1..200)", file=sys.stderr)
         return 2
-    if args.accel is not None and not 0.1 <= args.accel <= 50.0:
-        print(f"error: --accel {args.accel} out of range (allowed: 0.1..50 m/s^2)", file=sys.stderr)
-        return 2
     if args.autopilot == "ardupilot":
         from sitl.harness.ardupilot import BUILD_HINT, find_arducopter
 
@@ -447,7 +432,18 @@ def cmd_firmware_soak(args) -> int:
     work = Path(args.work_dir) if args.work_dir else None
     t0 = time.monotonic()
     runner = run_ardupilot if args.autopilot == "ardupilot" else run_px4
-    rows = runner(firmware, plans, threshold_s, work_dir=work, accel_m_s2=args.accel, log=lambda s: print(s, flush=True))
+    plant = None
+    if args.plant_airframe:
+        from failsafe.model.airframe import load_airframe
+        from failsafe.model.specs import ConfigError
+
+        plant = Path(args.plant_airframe)
+        try:
+            load_airframe(plant)  # its error names the file, the key, the value and the range, before anything boots
+        except (ConfigError, OSError) as exc:
+            print(f"error: --plant-airframe {plant}: {exc}", file=sys.stderr)
+            return 2
+    rows = runner(firmware, plans, threshold_s, work_dir=work, plant_airframe=plant, log=lambda s: print(s, flush=True))
     report = summarise(rows, args.autopilot, args.seed)
     report["wall_s"] = round(time.monotonic() - t0, 1)
     print(f"{args.autopilot}: {report['flights_flown']}/{report['flights']} flights flown, {report['engagements']} engagements, "
@@ -470,7 +466,11 @@ def add_cli(sub) -> None:
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), required=True)
     p.add_argument("--flights", type=int, default=20, help="healthy flights on the one booted firmware (1..200)")
     p.add_argument("--seed", type=int, default=1, help="the campaign's seed (wind, gusts, manoeuvres)")
-    p.add_argument("--accel", type=float, help="slew the velocity setpoints at this rate (m/s^2; default: steps)")
+    p.add_argument(
+        "--plant-airframe",
+        help="an airframe TOML the physics flies instead of the autopilot's and the "
+        "daemon's (a vehicle that is not its airframe file)",
+    )
     p.add_argument("--work-dir", help="the firmware's working directory, with the daemon's logs and tlogs (default: temporary)")
     p.add_argument("--report", help="write every flight and the summary (JSON) here")
     p.add_argument("--plots", help="write the peaks' plot here")
