@@ -492,3 +492,25 @@ def test_make_targets_run_what_the_docs_say(target, recipe):
     lines = [ln.strip() for ln in r.stdout.splitlines()]
     tail = lines[-len(recipe) :]  # after the venv's set-up, when pyproject.toml is newer than the stamp
     assert tail == recipe, r.stdout
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--flights", "0"], r"--flights 0 out of range \(allowed: 1\.\.200\)"),
+        (["--plant-airframe", "/nonexistent/plant.toml"], r"--plant-airframe /nonexistent/plant\.toml: .*plant\.toml"),
+    ],
+)
+def test_sitl_firmware_soak_names_a_bad_flag_before_it_boots_anything(args, match):
+    """`sitl firmware-soak` (docs/sitl.md) as a fresh process: a bad flight count or plant airframe is refused with
+    exit 2 and the flag named, before any firmware starts (without the firmware it says where to get it)."""
+    from sitl.harness.ardupilot import find_arducopter
+
+    r = subprocess.run([str(BIN / "sitl"), "firmware-soak", "--autopilot", "ardupilot", *args], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    if find_arducopter() is None and "--flights" not in args:
+        assert "ArduCopter" in r.stderr or "arducopter" in r.stderr, r.stderr
+    else:
+        assert re.search(match, r.stderr), r.stderr
+    assert "ready after" not in r.stdout  # nothing booted

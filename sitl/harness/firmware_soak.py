@@ -435,9 +435,10 @@ def cmd_firmware_soak(args) -> int:
     plant = None
     if args.plant_airframe:
         from failsafe.model.airframe import load_airframe
+        from failsafe.model.resources import resolve
         from failsafe.model.specs import ConfigError
 
-        plant = Path(args.plant_airframe)
+        plant = resolve(args.plant_airframe)  # a path, or a shipped one (sitl:airframes/paper_x_heavier.toml)
         try:
             load_airframe(plant)  # its error names the file, the key, the value and the range, before anything boots
         except (ConfigError, OSError) as exc:
