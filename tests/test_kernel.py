@@ -253,9 +253,12 @@ def test_a_lost_propeller_is_driven_faster():
 
 
 def test_the_plant_airframe_scales_the_model(paper_x_airframe):
-    m = Mismatch(mass_scale=1.1, inertia_scale=(1.2, 0.8, 1.0), motor_time_constant_up_s=0.05)
+    m = Mismatch(mass_scale=1.1, inertia_scale=(1.2, 0.8, 1.0), thrust_coeff_scale=0.88, drag_coeff_scale=1.3,
+                 motor_time_constant_up_s=0.05)  # fmt: skip
     af = m.plant_airframe(paper_x_airframe)
     assert af.mass_kg == pytest.approx(1.1 * paper_x_airframe.mass_kg, rel=1e-15)
+    assert af.thrust_coeff_n_s2 == pytest.approx(0.88 * paper_x_airframe.thrust_coeff_n_s2, rel=1e-15)
+    assert af.drag_coeff_n_m_s2 == pytest.approx(1.3 * paper_x_airframe.drag_coeff_n_m_s2, rel=1e-15)
     assert_allclose(af.inertia_diag_kg_m2, np.multiply(paper_x_airframe.inertia_diag_kg_m2, (1.2, 0.8, 1.0)), rtol=1e-15)
     assert af.motor_time_constant_up_s == af.motor_time_constant_down_s == 0.05  # down defaults to up
     fast_down = dataclasses.replace(m, motor_time_constant_down_s=0.0)

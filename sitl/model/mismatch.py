@@ -1,5 +1,6 @@
 """The plant the physics flies against the model the controller (or the detector) is designed
-on: model-mismatch studies scale its mass and inertia and give its motors their own lag.
+on: model-mismatch studies scale its mass, inertia, thrust and drag coefficients and give its
+motors their own lag.
 
 Pure: dataclasses only.
 """
@@ -19,6 +20,9 @@ class Mismatch:
 
     mass_scale: float = spec(gt=0.1, le=10.0, default=1.0)
     inertia_scale: tuple[float, ...] = spec(length=3, gt=0.1, le=10.0, default=(1.0, 1.0, 1.0))
+    # the rotors' thrust and drag-torque coefficients over the file's (a propeller the file does not describe)
+    thrust_coeff_scale: float = spec(gt=0.1, le=10.0, default=1.0)
+    drag_coeff_scale: float = spec(gt=0.1, le=10.0, default=1.0)
     # the plant's motor lag, when it differs from the model's (down defaults to up)
     motor_time_constant_up_s: float | None = spec(ge=0.0, le=1.0, unit="s", default=None)
     motor_time_constant_down_s: float | None = spec(ge=0.0, le=1.0, unit="s", default=None)
@@ -38,6 +42,8 @@ class Mismatch:
         changes = {
             "mass_kg": model.mass_kg * self.mass_scale,
             "inertia_diag_kg_m2": tuple(i * s for i, s in zip(model.inertia_diag_kg_m2, self.inertia_scale)),
+            "thrust_coeff_n_s2": model.thrust_coeff_n_s2 * self.thrust_coeff_scale,
+            "drag_coeff_n_m_s2": model.drag_coeff_n_m_s2 * self.drag_coeff_scale,
         }
         up, down = self.motor_time_constant_up_s, self.motor_time_constant_down_s
         if up is not None:
