@@ -414,6 +414,39 @@ def test_offboard_confirmation_plan_and_streaming():
     assert m.phase is Phase.LANDING and isinstance(acts[0], ev.ControlConfirmed)
 
 
+def test_a_vehicle_that_falls_behind_its_plan_is_planned_again_from_where_it_is():
+    m = flying_machine()
+    m.on_detection(detection(2), 1.0)
+    m.on_sample(sample(10.01), 1.01)  # planned from the 5 m hover
+    m.on_status(True, True, 6, None, 1.02)
+    s = SETTINGS.planning
+    # 0.5 s in, 4 m below the setpoint: not yet (planning.replan_interval_s), then once the interval is over
+    assert not any(isinstance(a, ev.Replanned) for a in m.on_sample(sample(10.5, pos=(0.0, 0.0, -1.0)), 1.5))
+    t = 10.01 + s.replan_interval_s + 0.01
+    # 1.2 m up and sinking at 4 m/s: no plan brakes that within its bound, the old one's error keeps the thrust up
+    assert not any(isinstance(a, ev.Replanned) for a in m.on_sample(sample(t, pos=(2.0, 0.0, -1.2), vel=(0.0, 0.0, 4.0)), 2.1))
+    assert m.replan_tried_s == t and m.plans == 1
+    t2 = t + 0.5  # within the interval of that try: not tried again
+    assert not any(isinstance(a, ev.Replanned) for a in m.on_sample(sample(t2, pos=(3.0, 0.0, -3.0), vel=(0.0, 0.0, 1.0)), 2.6))
+    t3 = t + s.replan_interval_s + 0.01
+    acts = m.on_sample(sample(t3, pos=(3.0, 0.0, -3.0), vel=(0.0, 0.0, 1.0)), 3.2)
+    (re,) = [a for a in acts if isinstance(a, ev.Replanned)]
+    assert re.error_m > s.replan_error_m and re.plans == 2
+    assert re.start_pos_ned_m == [3.0, 0.0, -3.0] and re.site_ned_m == [3.0, 0.0, 0.0]  # site below where it is now
+    assert m.plan_origin_s == t3 and m.engage_time_s == 10.01  # the first plan's time stays the engagement's
+    assert_allclose(m._setpoint(sample(t3)).pos_ned_m, (3.0, 0.0, -3.0))  # the new plan starts where the vehicle is
+    assert re.gcs_text()[1].startswith("Failsafe 3.") and "behind" in re.gcs_text()[1]
+    # on the new plan and within the error: no further plan
+    assert not any(isinstance(a, ev.Replanned) for a in m.on_sample(sample(t3 + 2.0, pos=(3.0, 0.0, -2.5)), 5.2))
+    off = dataclasses.replace(SETTINGS, planning=dataclasses.replace(s, replan_error_m=0.0))
+    m = FailsafeMachine(off, AIRFRAME, GAINS)
+    m.on_status(True, False, 3, 2, 0.0)
+    m.on_sample(sample(10.0), 0.0)
+    m.on_detection(detection(2), 1.0)
+    m.on_sample(sample(10.01), 1.01)
+    assert not any(isinstance(a, ev.Replanned) for a in m.on_sample(sample(12.0, pos=(9.0, 0.0, -1.0)), 3.0))  # 0: never
+
+
 def test_offboard_retries_then_aborts():
     m = flying_machine()
     acts = m.on_detection(detection(2), 0.0)

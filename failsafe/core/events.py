@@ -146,6 +146,22 @@ class Planned(Event):
 
 
 @dataclass(frozen=True)
+class Replanned(Event):
+    """The vehicle fell ``error_m`` behind its plan: planned again from its state (planning.replan_error_m)."""
+
+    name: ClassVar[str] = "replanned"
+    error_m: float
+    plans: int  # made since the engagement, this one included
+    site_ned_m: list
+    duration_s: float
+    start_pos_ned_m: list
+    start_vel_ned_m_s: list
+
+    def gcs_text(self):
+        return SEVERITY_WARNING, f"Failsafe {self.error_m:.1f} m behind, new landing at {_ne(self.site_ned_m)}"
+
+
+@dataclass(frozen=True)
 class PlanFallback(Event):
     name: ClassVar[str] = "plan_fallback"
     error: str

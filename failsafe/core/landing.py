@@ -19,7 +19,7 @@ that point moved by ``offset_ne_m``, or ``site_ne_m`` (``"fixed"``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from failsafe.control.planner import (
     PEAK_ACCELERATION_FACTOR,
@@ -44,6 +44,32 @@ class LandingPlan:
     descent_start_s: float  # plan time at which the touchdown descent begins
     brake_s: float = 0.0  # the plan first brakes to rest for this long (a start faster than the bounds)
     brake_within_bound: bool = True  # False: the sink was too fast to stop above the approach height within the braking bound
+
+
+def falling_behind(s: PlanningSettings, since_s: float, pos_ned_m, vel_ned_m_s, setpoint) -> bool:
+    """``planning.replan_error_m`` from the setpoint and moving away from it, ``replan_interval_s`` after the
+    last plan (or the last try)."""
+    if s.replan_error_m <= 0.0 or since_s < s.replan_interval_s:
+        return False
+    dp = [a - b for a, b in zip(pos_ned_m, setpoint.pos_ned_m)]
+    dv = [a - b for a, b in zip(vel_ned_m_s, setpoint.vel_ned_m_s)]
+    return math.hypot(*dp) > s.replan_error_m and sum(a * b for a, b in zip(dp, dv)) > 0.0
+
+
+def replan(s: PlanningSettings, since_s: float, pos_ned_m, vel_ned_m_s, setpoint, landing_gear_height_m: float):
+    """``(plan, due)``: a new plan from the vehicle's state when it is falling behind its plan
+    (:func:`falling_behind`): it cannot follow that plan (a plant heavier than its file, the thrust saturated),
+    and tracking a plan it has fallen behind only drives it further.  The plan is None when not due (``due``
+    False), or when the new plan could not brake within its bound (sinking too fast for the height left): then
+    the old plan's error keeps the thrust at its most, which is all there is, and the caller tries again an
+    interval later."""
+    if not falling_behind(s, since_s, pos_ned_m, vel_ned_m_s, setpoint):
+        return None, False
+    try:
+        new = plan_landing(s, pos_ned_m, vel_ned_m_s, landing_gear_height_m)
+    except PlanError:
+        new = plan_landing(replace(s, path="line", site="below", duration_s=0.0), pos_ned_m, vel_ned_m_s, landing_gear_height_m)
+    return (new if new.brake_within_bound else None), True
 
 
 def rest_to_rest_duration(length_m: float, descent_m: float, s: PlanningSettings) -> float:

@@ -44,7 +44,7 @@ from failsafe.control.controllers import make_controller
 from failsafe.control.planner import PlanError, Setpoint
 from failsafe.core import events as ev
 from failsafe.core.detection import Detection
-from failsafe.core.landing import LandingPlan, plan_landing
+from failsafe.core.landing import LandingPlan, plan_landing, replan
 from failsafe.core.linkdelay import ArrivalLag
 from failsafe.core.model_detector import ModelDetector
 from failsafe.core.prediction import StatePredictor
@@ -194,6 +194,9 @@ class FailsafeMachine:
         self.birotor = None
         self.landing: LandingPlan | None = None
         self.engage_time_s: float | None = None  # vehicle clock
+        self.plan_origin_s: float | None = None  # vehicle clock of the current plan's t = 0
+        self.plans = 0  # made since the engagement
+        self.replan_tried_s = -math.inf  # vehicle clock of the last new plan refused (it could not brake in time)
         self.engage_pos_ned_m = None
         self.engaged_at: float | None = None  # wall
         self.mode_requested_at: float | None = None  # wall
@@ -490,6 +493,8 @@ class FailsafeMachine:
         if self.phase in (Phase.ENGAGING, Phase.LANDING):
             if self.landing is None and self.engage_time_s is not None and sample.time_s > self.engage_time_s:
                 acts += self._make_plan(sample)
+            elif self.landing is not None:
+                acts += self._maybe_replan(sample)
             controls = self._step(sample)
             acts += self._check_touchdown(sample)
             if self.phase is not Phase.TOUCHDOWN:
@@ -586,9 +591,11 @@ class FailsafeMachine:
             # fall back to the bounds-chosen straight descent below the vehicle
             fallback = dataclasses.replace(self.s.planning, path="line", site="below", duration_s=0.0)
             self.landing = plan_landing(fallback, st.pos_ned_m, st.vel_ned_m_s, self.airframe.landing_gear_height_m)
-            self.engage_time_s = sample.time_s
+            self.engage_time_s = self.plan_origin_s = sample.time_s
+            self.plans = 1
             return [ev.PlanFallback(str(exc))]
-        self.engage_time_s = sample.time_s
+        self.engage_time_s = self.plan_origin_s = sample.time_s
+        self.plans = 1
         lp = self.landing
         acts = []
         if lp.brake_s > 0.0:
@@ -597,11 +604,32 @@ class FailsafeMachine:
         return acts + [ev.Planned(r3(lp.site_ned_m), round(lp.plan.duration_s, 2), round(lp.descent_start_s, 2), len(lp.plan.segments),
                                   r3(st.pos_ned_m), r3(st.vel_ned_m_s))]  # fmt: skip
 
+    def _maybe_replan(self, sample: Sample) -> list:
+        """A vehicle that has fallen ``planning.replan_error_m`` behind is planned again from its state
+        (failsafe.core.landing.replan), before the touchdown descent: that one starts low and slow."""
+        lp = self.landing
+        plan_t = sample.time_s - self.plan_origin_s
+        if plan_t >= lp.descent_start_s:
+            return []
+        st = sample.state
+        sp = lp.plan.update(plan_t)
+        since = sample.time_s - max(self.plan_origin_s, self.replan_tried_s)
+        new, due = replan(self.s.planning, since, st.pos_ned_m, st.vel_ned_m_s, sp, self.airframe.landing_gear_height_m)
+        if new is None:
+            if due:
+                self.replan_tried_s = sample.time_s  # behind, but no better plan: try again an interval later
+            return []
+        self.landing, self.plan_origin_s = new, sample.time_s
+        self.plans += 1
+        r3 = lambda v: [round(c, 3) for c in v]  # noqa: E731
+        return [ev.Replanned(round(math.dist(st.pos_ned_m, sp.pos_ned_m), 2), self.plans, r3(new.site_ned_m),
+                             round(new.plan.duration_s, 2), r3(st.pos_ned_m), r3(st.vel_ned_m_s))]  # fmt: skip
+
     def _setpoint(self, sample: Sample) -> Setpoint:
         if self.landing is None:
             p = self.engage_pos_ned_m or sample.state.pos_ned_m
             return Setpoint(0.0, tuple(p), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-        return self.landing.plan.update(sample.time_s - self.engage_time_s)
+        return self.landing.plan.update(sample.time_s - self.plan_origin_s)
 
     def effect_time_s(self, sample: Sample) -> float:
         return self._effect_times(sample)[0]
@@ -672,7 +700,7 @@ class FailsafeMachine:
 
     def _check_touchdown(self, sample: Sample) -> list:
         lp = self.landing
-        if lp is None or sample.time_s - self.engage_time_s < lp.descent_start_s:
+        if lp is None or sample.time_s - self.plan_origin_s < lp.descent_start_s:
             return []
         st = sample.state
         on_ground = self.status.landed_state == MAV_LANDED_STATE_ON_GROUND

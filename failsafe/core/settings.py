@@ -133,6 +133,10 @@ class PlanningSettings:
     touchdown_speed_m_s: float = spec(gt=0.0, le=2.0, unit="m/s")
     touchdown_overshoot_m: float = spec(ge=0.0, le=2.0, unit="m")
     max_braking_acceleration_m_s2: float = spec(gt=0.0, le=20.0, unit="m/s^2", default=1.5)
+    # a vehicle this far from its plan's setpoint (one that cannot follow it: a plant heavier than its file, the
+    # thrust saturated) is planned again from where it is, at most once per replan_interval_s; 0: never
+    replan_error_m: float = spec(ge=0.0, le=100.0, unit="m", default=3.0)
+    replan_interval_s: float = spec(ge=0.0, le=60.0, unit="s", default=1.0)
 
 
 @dataclass(frozen=True)

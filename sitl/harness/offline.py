@@ -19,6 +19,7 @@ import numpy as np
 
 from failsafe.control.controllers import VehicleState, make_controller
 from failsafe.control.planner import PEAK_VELOCITY_FACTOR, Line, Plan
+from failsafe.core.landing import replan
 from failsafe.model.airframe import Airframe
 from failsafe.model.record import FlightRecord
 from failsafe.model.resources import data_file
@@ -111,11 +112,13 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
         raise ConfigError(sc.name, "start.second_failed_motor", second,
                           f"{model.opposite(sc.failed_motor)} offline (motor {sc.failed_motor}'s opposite)",
                           "is on the flying pair: that is the daemon's to judge (loopback.second_failed_motor)")  # fmt: skip
+    planning = None  # the daemon's planning settings: it plans again when the vehicle falls behind
     if sc.plan_source == "daemon":
         lp = sc.daemon_plan(model)
         full = lp.plan  # it ends with the daemon's own touchdown descent
         plan = Plan(full.segments[:-1])  # the tracked part: up to the touchdown descent
         site = lp.site_ned_m
+        planning, descent_start_s = sc.daemon_planning(), lp.descent_start_s
     else:
         plan = sc.build_plan()
         site = plan.end_ned_m
@@ -174,7 +177,12 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     applied = tuple(motors0)
     loss = ac.loss_fraction
 
-    for k in range(n_steps):
+    plan_origin_s = st.reaction_delay_s  # sim time of the current plan's t = 0
+    replans = 0
+    replan_tried_s = -math.inf
+    k = -1
+    while k + 1 < n_steps:  # n_steps grows with a new plan
+        k += 1
         t = k * dt_c
         xs = x.tolist()  # the state as Python floats, once per control period
         if touchdown is None:
@@ -192,11 +200,26 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
         else:
             lost = lost_up = False
         if touchdown is None:
-            setpoint = full.update(t - st.reaction_delay_s)
+            setpoint = full.update(t - plan_origin_s)
             fresh = sensor.measure(x)
             measurements.append(measurements[-1] if lost and measurements else fresh)  # downlink loss: held
             meas = measurements[0]  # the oldest kept: meas_delay_steps periods old once full
             via_link = k >= delay_steps
+            plan_t = t - plan_origin_s
+            lp = None
+            if via_link and planning is not None and plan_t < descent_start_s:
+                # as the daemon does (failsafe/core/machine.py): planned again from the measured state
+                since = t - max(plan_origin_s, replan_tried_s)
+                lp, due = replan(planning, since, meas.pos_ned_m, meas.vel_ned_m_s, setpoint, model.landing_gear_height_m)
+                if lp is None and due:
+                    replan_tried_s = t
+            if lp is not None:
+                full, plan_origin_s, descent_start_s = lp.plan, t, lp.descent_start_s
+                plan, site = Plan(full.segments[:-1]), lp.site_ned_m
+                replans += 1
+                t_end = t + full.duration_s + TIMEOUT_MARGIN_S
+                n_steps = int(math.ceil(t_end / dt_c)) if stop_at_s is None else n_steps
+                setpoint = full.update(0.0)
             if observe is not None:
                 observe(t, x.copy())
             if not via_link:
@@ -261,16 +284,28 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
             plant.advance(applied, until - done)
             done = until
 
-    report = build_report(sc, record, plan, site, touchdown, outcome, saturated_steps, plant.time_s, time.perf_counter() - wall0)
-    report["max_altitude_loss_m"] = max_sink_m
+    report = build_report(sc, record, plan, site, touchdown, outcome, saturated_steps, plant.time_s, time.perf_counter() - wall0,
+                          plan_origin_s)  # fmt: skip
+    report["max_altitude_loss_m"] = max_sink_m  # below the plan being flown (a new plan starts where the vehicle is)
+    report["replans"] = replans
     return report, record
 
 
 def build_report(
-    sc, record: FlightRecord, plan: Plan, site, touchdown, outcome, saturated_steps, sim_time_s, wall_time_s
+    sc,
+    record: FlightRecord,
+    plan: Plan,
+    site,
+    touchdown,
+    outcome,
+    saturated_steps,
+    sim_time_s,
+    wall_time_s,
+    plan_origin_s: float | None = None,
 ) -> dict:
-    """The scenario report (tracking figures over the plan, see :mod:`sitl.harness.metrics`)."""
-    plan_end = plan.duration_s + sc.start.reaction_delay_s
+    """The scenario report (tracking figures over the plan, see :mod:`sitl.harness.metrics`); ``plan_origin_s``:
+    the sim time the (last) plan began, by default the end of the reaction delay."""
+    plan_end = plan.duration_s + (sc.start.reaction_delay_s if plan_origin_s is None else plan_origin_s)
     return {
         "scenario": sc.name,
         "controller": sc.controller,
