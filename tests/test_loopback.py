@@ -24,6 +24,7 @@ from sitl.harness.loopback import BIN, EventTail, Ports, failsafe_config, quiet_
 from sitl.harness.offline import run_offline
 from sitl.harness.processes import Processes
 from sitl.harness.scenario import load_scenario
+from sitl.model.mismatch import Mismatch
 
 from .conftest import SITL_DATA
 from .daemon_proc import ENGAGED
@@ -130,6 +131,30 @@ def test_failure_in_motion_brakes_and_lands(tmp_path, vel_ned_m_s):
     events = [json.loads(x) for x in (tmp_path / "failsafe.jsonl").read_text().splitlines() if x.startswith("{")]
     assert any(e["event"] == "brakes_first" for e in events)
     assert any(e["event"] == "planned" for e in events)
+
+
+def test_a_vehicle_heavier_than_its_file_is_learned_before_the_failure_and_lands(tmp_path):
+    """Issue 18: mass x1.12 in [mismatch] (the SITL flies it, the daemon has the file): while monitoring the daemon
+    learns the hover thrust 12 % above the file's, tells the GCS, designs the loop for it, and the landing after
+    the failure at 20 s lands."""
+    base = scenario("hover_failure_x")
+    sc = dataclasses.replace(
+        base, mismatch=Mismatch(mass_scale=1.12), loopback=dataclasses.replace(base.loopback, inject_at_s=20.0)
+    )
+    r = run_loopback(sc, tmp_path, progress=lambda *a: None)[0]
+    events = [json.loads(x) for x in (tmp_path / "failsafe.jsonl").read_text().splitlines() if x.startswith("{")]
+    learned = [e for e in events if e["event"] == "learned"]
+    det = next(e for e in events if e["event"] == "detected")
+    before = [e for e in learned if e["ts"] < det["ts"]]
+    assert before, learned
+    last = before[-1]
+    assert last["hover_thrust_scale"] == pytest.approx(1.12, rel=0.03), last
+    assert last["hover_thrust_scale_sd"] < 0.01 and last["judged_s"] >= 5.0
+    assert before[0]["tell_gcs"] and sum(e["tell_gcs"] for e in learned) == 1  # told once this flight
+    redesigned = [e for e in events if e["event"] == "loop_redesigned" and e["ts"] < det["ts"]]
+    assert redesigned and redesigned[-1]["hover_thrust_scale"] == pytest.approx(1.12, rel=0.03)
+    assert r["outcome"] == "landed", r
+    assert r["touchdown_speed_m_s"] <= 0.5 and r["touchdown_tilt_deg"] <= 30.0
 
 
 def test_propeller_loss_detected_within_150ms(tmp_path):

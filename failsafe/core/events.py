@@ -349,6 +349,31 @@ class DetectorPeak(Event):
 
 
 @dataclass(frozen=True)
+class Learned(Event):
+    """What the daemon has learned of the vehicle while monitoring (failsafe/core/learning.py): logged once it
+    has judged long enough and whenever it moves beyond its uncertainty; ``redesign`` when the birotor loop is
+    designed for it.  ``tell_gcs``: the first estimate of a flight that is more than learning.warn_fraction from
+    the airframe file."""
+
+    name: ClassVar[str] = "learned"
+    OPTIONAL: ClassVar[tuple[str, ...]] = ("link_rtt_median_ms", "link_rtt_p95_ms")
+    hover_thrust_scale: float  # the measured hover thrust over the file's prediction (1.12: 12 % heavier)
+    hover_thrust_scale_sd: float
+    judged_s: float
+    samples: int
+    redesign: bool
+    tell_gcs: bool
+    link_rtt_median_ms: float | None = None  # the link's round trip, as the TIMESYNC probes measured it
+    link_rtt_p95_ms: float | None = None
+
+    def gcs_text(self):
+        if not self.tell_gcs:
+            return None
+        pct = (self.hover_thrust_scale - 1.0) * 100.0
+        return SEVERITY_WARNING, f"Failsafe: hover thrust {pct:+.0f}% off the airframe file, loop adapted"
+
+
+@dataclass(frozen=True)
 class OtherDdsPublisher(Event):
     """Another writer on a DDS topic the daemon commands PX4 on: PX4 takes every publisher's samples, so the
     vehicle may get motor commands or offboard heartbeats that are not ours."""

@@ -45,6 +45,7 @@ from failsafe.control.planner import PlanError, Setpoint
 from failsafe.core import events as ev
 from failsafe.core.detection import Detection
 from failsafe.core.landing import LandingPlan, plan_landing, replan
+from failsafe.core.learning import adapted_airframe
 from failsafe.core.linkdelay import ArrivalLag
 from failsafe.core.model_detector import ModelDetector
 from failsafe.core.prediction import StatePredictor
@@ -145,7 +146,9 @@ TRANSITIONS: dict[Phase, frozenset[Phase]] = {
 class FailsafeMachine:
     def __init__(self, settings: FailsafeSettings, airframe: Airframe, gains):
         self.s = settings
-        self.airframe = airframe
+        self.file_airframe = airframe  # the airframe file's
+        self.airframe = airframe  # what the loop is designed on: the file's, adapted to what was learned
+        self.hover_thrust_scale = 1.0  # the learned hover thrust over the file's (failsafe/core/learning.py)
         self.gains = gains
         self.dt_s = 1.0 / settings.control.rate_hz
         # one controller per possible failure, designed now: the LQR design takes
@@ -165,21 +168,31 @@ class FailsafeMachine:
         self.last_sample: Sample | None = None
         self._reset_flight()
 
-    def design_controllers(self, loop_delay_s: float) -> dict:
-        """One controller per possible failure, designed for ``loop_delay_s`` (pure; milliseconds each)."""
+    def design_controllers(self, loop_delay_s: float, hover_thrust_scale: float | None = None) -> dict:
+        """One controller per possible failure, designed for ``loop_delay_s`` and on the file's airframe adapted
+        to ``hover_thrust_scale`` (default: the one in use) (pure; milliseconds each)."""
+        scale = self.hover_thrust_scale if hover_thrust_scale is None else hover_thrust_scale
+        af = adapted_airframe(self.file_airframe, scale)
         c = self.s.control
         design_delay_s = 0.0 if self.predictor is not None else loop_delay_s  # the prediction covers the delay
         gains = self.gains
         if self.predictor is not None and hasattr(gains, "r_torque"):
             gains = dataclasses.replace(gains, r_torque=gains.r_torque * c.predict_r_torque_scale)
-        return {m.number: make_controller(c.controller, self.airframe, m.number, gains, self.dt_s, design_delay_s)
-                for m in self.airframe.motors}  # fmt: skip
+        return {m.number: make_controller(c.controller, af, m.number, gains, self.dt_s, design_delay_s)
+                for m in af.motors}  # fmt: skip
 
-    def use_controllers(self, controllers: dict, loop_delay_s: float) -> bool:
-        """Swap in controllers designed for a measured loop delay; only while monitoring (never mid-landing)."""
+    def use_controllers(self, controllers: dict, loop_delay_s: float, hover_thrust_scale: float | None = None) -> bool:
+        """Swap in controllers designed for a measured loop delay and a learned hover thrust (with the airframe
+        they were designed on, for the plan, the pair monitor and the state prediction); only while monitoring
+        (never mid-landing)."""
         if self.phase is not Phase.MONITORING:
             return False
         self.controllers, self.loop_delay_s = controllers, loop_delay_s
+        if hover_thrust_scale is not None and hover_thrust_scale != self.hover_thrust_scale:
+            self.hover_thrust_scale = hover_thrust_scale
+            self.airframe = adapted_airframe(self.file_airframe, hover_thrust_scale)
+            if self.predictor is not None:
+                self.predictor.mass_kg = self.airframe.mass_kg
         return True
 
     def _reset_flight(self) -> None:

@@ -111,6 +111,9 @@ class ModelDetectorState:
     cusum_s: tuple = (0.0, 0.0, 0.0, 0.0)
     best_motor: int = 0
     judged: bool = False
+    dt_s: float = 0.0  # the interval judged
+    thrust_n: float = 0.0  # the rotors' total thrust over it, as the airframe file predicts it from the outputs
+    specific_force_z_m_s2: float = 0.0  # measured (FRD)
 
 
 @dataclass(frozen=True)
@@ -292,7 +295,7 @@ class ModelDetector:
             self.baseline = [b + a * (v - b) for b, v in zip(self.baseline, raw)]
         if s.degraded_fraction > 0.0:
             self._judge_degraded(t, judged, mean_w2)
-        self.state = ModelDetectorState(t, tuple(r), tuple(lost), tuple(self.cusum), best + 1, judged)
+        self.state = ModelDetectorState(t, tuple(r), tuple(lost), tuple(self.cusum), best + 1, judged, dt, thrust, sf[2])
         return out
 
     def _judge_degraded(self, t: float, judged: bool, mean_w2) -> None:

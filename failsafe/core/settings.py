@@ -230,6 +230,30 @@ class LogSettings:
 
 
 @dataclass(frozen=True)
+class LearningSettings:
+    """What the daemon learns while it monitors (failsafe/core/learning.py): the hover thrust against the file."""
+
+    enabled: bool = spec(default=True)
+    hover_thrust_prior_sd: float = spec(gt=0.0, le=1.0, default=0.2)
+    hover_thrust_process_sd_per_sqrt_s: float = spec(ge=0.0, le=1.0, unit="1/sqrt(s)", default=0.002)
+    specific_force_sd_m_s2: float = spec(gt=0.0, le=100.0, unit="m/s^2", default=1.0)
+    min_specific_force_m_s2: float = spec(ge=0.0, le=30.0, unit="m/s^2", default=4.0)
+    gate_sd: float = spec(gt=0.0, le=100.0, default=5.0)
+    min_judged_s: float = spec(ge=0.0, le=600.0, unit="s", default=5.0)
+    redesign_sd: float = spec(ge=0.0, le=100.0, default=3.0)
+    redesign_min_change: float = spec(ge=0.0, le=1.0, default=0.01)
+    scale_range: tuple[float, ...] = spec(length=2, gt=0.1, le=10.0, default=(0.7, 1.3))
+    warn_fraction: float = spec(ge=0.0, le=1.0, default=0.10)
+
+    def _validate(self, source: str, prefix: str) -> None:
+        lo, hi = self.scale_range
+        if not lo < 1.0 < hi:
+            raise ConfigError(
+                source, prefix + "scale_range", list(self.scale_range), "[lo, hi] with lo < 1 < hi", "does not hold 1"
+            )
+
+
+@dataclass(frozen=True)
 class FailsafeSettings:
     airframe: str = spec()
     link: LinkSettings = spec()
@@ -242,6 +266,7 @@ class FailsafeSettings:
     shutdown: ShutdownSettings = spec()
     resume: ResumeSettings = spec()
     log: LogSettings = spec()
+    learning: LearningSettings = spec(default=LearningSettings())
     px4_dds: Px4DdsSettings | None = spec(default=None)
     base_dir: str = spec(default=".")
 

@@ -41,6 +41,7 @@ from failsafe.adapters.base import DdsMotors
 from failsafe.adapters.px4_mavlink import overrides_refused
 from failsafe.core import events as ev
 from failsafe.core.detection import FailureDetector
+from failsafe.core.learning import HoverThrustEstimator, Learner
 from failsafe.core.linkdelay import LinkDelayEstimator, needed_loop_delay_s
 from failsafe.core.machine import ACTIVE_PHASES, Disarm, FailsafeMachine, Override, Phase, Release, RequestControl
 from failsafe.core.messages import (
@@ -130,7 +131,11 @@ class StopFastPath:
 
 @dataclass(frozen=True)
 class Redesign:
+    """Design the controllers for this loop delay and learned hover thrust (None: the one in use), off the
+    event loop, then :meth:`DaemonCore.redesigned`."""
+
     loop_delay_s: float
+    hover_thrust_scale: float | None = None
 
 
 @dataclass(frozen=True)
@@ -180,6 +185,9 @@ class DaemonCore:
         )
         model = ModelDetector(settings.detection.model, af) if settings.detection.model.enabled else None
         self.detector = FusedDetector(esc, model)
+        ls = settings.learning
+        self.learner = Learner(ls, HoverThrustEstimator(ls, af)) if ls.enabled and model is not None else None
+        self.learn_warned = False  # the GCS was told this flight
         t = settings.telemetry
         self.assembler = StateAssembler(
             t.max_sample_skew_s, t.max_position_m, t.max_speed_m_s, t.max_rate_rad_s, t.max_time_jump_s, t.resync_samples
@@ -364,15 +372,19 @@ class DaemonCore:
             self._out.append(Redesign(need))
         return self._end()
 
-    def design(self, loop_delay_s: float) -> dict:
-        """The controllers for ``loop_delay_s`` (pure, milliseconds each: the caller runs it off its event loop)."""
-        return self.machine.design_controllers(loop_delay_s)
+    def design(self, loop_delay_s: float, hover_thrust_scale: float | None = None) -> dict:
+        """The controllers for ``loop_delay_s`` and a learned hover thrust (pure, milliseconds each: the caller
+        runs it off its event loop)."""
+        return self.machine.design_controllers(loop_delay_s, hover_thrust_scale)
 
-    def redesigned(self, controllers: dict, loop_delay_s: float) -> list:
+    def redesigned(self, controllers: dict, loop_delay_s: float, hover_thrust_scale: float | None = None) -> list:
         """The controllers a :class:`Redesign` designed: used unless a landing began meanwhile."""
         self._begin()
-        if self.machine.use_controllers(controllers, loop_delay_s):
-            self._log("loop_redesigned", loop_delay_ms=round(loop_delay_s * 1e3, 1))
+        if self.machine.use_controllers(controllers, loop_delay_s, hover_thrust_scale):
+            if hover_thrust_scale is not None and self.learner is not None:
+                self.learner.designed_for = hover_thrust_scale
+            self._log("loop_redesigned", loop_delay_ms=round(loop_delay_s * 1e3, 1),
+                      hover_thrust_scale=round(self.machine.hover_thrust_scale, 4))  # fmt: skip
         self._redesign_pending = None
         self._over_design = 0
         return self._end()
@@ -507,6 +519,10 @@ class DaemonCore:
             self._act(m.on_status(obj.armed, obj.companion, obj.mode, None, now_s), now_s)
             if was_armed and not obj.armed:
                 self._report_peak("disarmed", now_s)
+                if self.learner is not None:  # the next flight learns again (a battery, a payload): the loop keeps its design
+                    self.learner.estimator.reset()
+                    self.learner.told = False
+                    self.learn_warned = False
             self._stand_off(obj, now_s)
         elif isinstance(obj, Landed):
             # only the landed state: arming and the mode come from HEARTBEATs (and ACKs), never from
@@ -537,8 +553,17 @@ class DaemonCore:
         if self.machine.phase is not Phase.MONITORING:
             self._act(self.machine.on_imu(time_s, gyro, specific_force), now_s)  # the pair monitor (machine.py)
             return
-        for det in self.detector.on_imu(time_s, gyro, specific_force, judge=self.machine.height_below_model_min_m() is None):
+        judge = self.machine.height_below_model_min_m() is None
+        for det in self.detector.on_imu(time_s, gyro, specific_force, judge=judge):
             self._on_detection(det, now_s)
+        if self.learner is not None and judge and self.machine.phase is Phase.MONITORING:
+            st = self.detector.model.state
+            if (
+                st.time_s == time_s
+                and st.judged
+                and self.learner.estimator.update(st.dt_s, st.thrust_n, st.specific_force_z_m_s2)
+            ):
+                self._maybe_learned(now_s)
         for d in self.detector.take_degraded():  # a warning: the autopilot still flies it as a quad
             self._act([ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)], now_s)
 
@@ -558,6 +583,25 @@ class DaemonCore:
         self.standing_off = other
         self._out.append(OffboardStream(not other))
         self._act([ev.OffboardByAnother(other)], now_s)
+
+    def _maybe_learned(self, now_s: float) -> None:
+        """The hover thrust estimate, when it is worth telling: logged, designed for when it moved from what the
+        loop is designed on (off the event loop: a :class:`Redesign`), and told to the GCS once per flight when
+        it is learning.warn_fraction off the file."""
+        e = self.learner.learned()
+        if e is None:
+            return
+        ls = self.s.learning
+        redesign = abs(e.scale - self.machine.hover_thrust_scale) >= ls.redesign_min_change and self._redesign_pending is None
+        tell = not self.learn_warned and abs(e.scale - 1.0) > ls.warn_fraction
+        self.learn_warned = self.learn_warned or tell
+        est = self.link_delay.estimate()
+        self._act([ev.Learned(round(e.scale, 4), round(e.sd, 4), round(e.judged_s, 2), e.samples, redesign, tell,
+                              round(est.rtt_median_s * 1e3, 2) if est else None, round(est.rtt_p95_s * 1e3, 2) if est else None)],
+                  now_s)  # fmt: skip
+        if redesign:
+            self._redesign_pending = self.machine.loop_delay_s
+            self._out.append(Redesign(self.machine.loop_delay_s, e.scale))
 
     def _report_peak(self, why: str, now_s: float) -> None:
         """The model detector's highest CUSUM since the last report (a flight's margin to a false alarm)."""

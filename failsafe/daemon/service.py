@@ -70,6 +70,7 @@ class FailsafeService:
         self.transport: asyncio.DatagramTransport | None = None
         self.dds = None  # the DDS transport (failsafe.daemon.dds), open while the adapter's output needs it
         self._predict_timer: asyncio.TimerHandle | None = None
+        self._redesigns: asyncio.Queue = asyncio.Queue()  # the policy's Redesign actions, for the design task
         # restart and resume (failsafe/daemon/resume.py): a pre-bound socket, the saved state, the fast path
         self._sock = sock
         self.resume_state = resume
@@ -124,7 +125,9 @@ class FailsafeService:
             elif isinstance(a, p.OffboardStream):
                 if self.dds is not None:
                     self.dds.set_offboard_heartbeat(a.on)
-            else:  # a Redesign is carried out by the link-delay task that asked for it
+            elif isinstance(a, p.Redesign):  # carried out by the design task, off the event loop
+                self._redesigns.put_nowait(a)
+            else:
                 raise TypeError(f"action {a!r} cannot be carried out here")
 
     def on_datagram(self, data: bytes, addr) -> None:
@@ -209,6 +212,7 @@ class FailsafeService:
                 tg.create_task(self._watchdog_task(), name="sd-watchdog"),
                 tg.create_task(self._every(1.0, self.core.blind_check), name="blind-warnings"),
                 tg.create_task(self._link_delay_task(), name="link-delay-probe"),
+                tg.create_task(self._design_task(), name="loop-design"),
                 tg.create_task(self._every(1.0, self._dds_publishers), name="dds-publishers"),
             ]
             if self.fast_path is not None:
@@ -257,19 +261,21 @@ class FailsafeService:
             self.execute(tick(time.monotonic()))
 
     async def _link_delay_task(self) -> None:
-        """Probe the link's round trip; a redesign the policy asks for runs in a thread (milliseconds of LQR
-        design must not hold up the loop), then goes back to the policy."""
+        """Probe the link's round trip (a redesign it calls for goes to the design task)."""
         period = self.s.control.link_probe_period_s
         if period <= 0.0 or self.s.link.lockstep:  # lockstep reads TIMESYNC as sample acknowledgements
             return
         while True:
             await asyncio.sleep(period)
-            acts = self.core.probe_link(time.monotonic(), time.monotonic_ns())
-            self.execute([a for a in acts if not isinstance(a, p.Redesign)])
-            for a in acts:
-                if isinstance(a, p.Redesign):
-                    controllers = await asyncio.to_thread(self.core.design, a.loop_delay_s)
-                    self.execute(self.core.redesigned(controllers, a.loop_delay_s))
+            self.execute(self.core.probe_link(time.monotonic(), time.monotonic_ns()))
+
+    async def _design_task(self) -> None:
+        """The redesigns the policy asks for (a measured link delay, a learned hover thrust) run in a thread:
+        milliseconds of LQR design must not hold up the loop; then they go back to the policy."""
+        while True:
+            a = await self._redesigns.get()
+            controllers = await asyncio.to_thread(self.core.design, a.loop_delay_s, a.hover_thrust_scale)
+            self.execute(self.core.redesigned(controllers, a.loop_delay_s, a.hover_thrust_scale))
 
     async def _fast_path_task(self) -> None:
         """The saved safe descent bridges the start-up for at most ``RESUME_BRIDGE_S``."""

@@ -1,0 +1,103 @@
+"""What the daemon learns while monitoring (failsafe/core/learning.py): the hover thrust against the file."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from failsafe.core.learning import HoverThrustEstimator, Learner, adapted_airframe
+from failsafe.core.model_detector import ModelDetector
+from failsafe.core.settings import LearningSettings, load_settings
+from failsafe.model.airframe import load_airframe
+from failsafe.model.specs import ConfigError, from_dict
+
+from .conftest import FAILSAFE_DATA
+
+SETTINGS = load_settings(FAILSAFE_DATA / "failsafe.toml")
+AIRFRAME = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+
+
+def _hover(estimator, scale, seconds, rate_hz=100.0, sd=0.3, seed=0, thrust_wobble=0.2):
+    """A vehicle ``scale`` times the file's thrust per newton of weight: its autopilot commands that much more of the
+    file's thrust for the accelerometer's -g (wobbling, as it manoeuvres: the ratio is what is measured)."""
+    rng = np.random.default_rng(seed)
+    af = AIRFRAME
+    dt = 1.0 / rate_hz
+    for k in range(int(seconds * rate_hz)):
+        fz = af.gravity_m_s2 * (1.0 + thrust_wobble * math.sin(0.7 * k * dt))  # climbs and sinks
+        thrust = scale * af.mass_kg * fz
+        estimator.update(dt, thrust, -fz + rng.normal(0.0, sd))
+
+
+@pytest.mark.parametrize("scale", [0.85, 1.0, 1.12, 1.0 / 0.88])
+def test_the_hover_thrust_scale_is_found_within_a_percent_in_twenty_seconds(scale):
+    est = HoverThrustEstimator(SETTINGS.learning, AIRFRAME)
+    _hover(est, scale, 20.0)
+    e = est.estimate()
+    assert_allclose(e.scale, scale, rtol=0.01)
+    assert 0.0 < e.sd < 0.01 and abs(e.scale - scale) < 4.0 * e.sd + 1e-3
+    assert e.judged_s == pytest.approx(20.0, abs=0.02) and e.samples == 2000
+
+
+def test_what_is_not_a_thrust_measurement_is_not_taken():
+    est = HoverThrustEstimator(SETTINGS.learning, AIRFRAME)
+    _hover(est, 1.1, 10.0, sd=0.05)
+    before = est.estimate()
+    w = AIRFRAME.mass_kg * AIRFRAME.gravity_m_s2
+    assert not est.update(0.01, w * 1.1, -30.0 * AIRFRAME.gravity_m_s2 / 9.81 * 3)  # a jolt: gated out
+    assert not est.update(0.01, w, -1.0)  # near free fall: below min_specific_force_m_s2
+    assert not est.update(0.01, math.nan, -9.81) and not est.update(0.0, w, -9.81) and not est.update(0.01, 0.0, -9.81)
+    assert est.estimate() == before
+
+
+def test_the_learner_tells_once_judged_and_again_only_when_it_moves_beyond_its_uncertainty():
+    ls = SETTINGS.learning
+    lr = Learner(ls, HoverThrustEstimator(ls, AIRFRAME))
+    _hover(lr.estimator, 1.12, ls.min_judged_s * 0.9)
+    assert lr.learned() is None  # not judged long enough
+    _hover(lr.estimator, 1.12, ls.min_judged_s * 0.2, seed=1)
+    first = lr.learned()
+    assert first is not None and first.scale == pytest.approx(1.12, rel=0.02)
+    lr.designed_for = first.scale
+    _hover(lr.estimator, 1.12, 2.0, seed=2)
+    assert lr.learned() is None  # within its uncertainty of the design
+    lr.designed_for = 1.0  # a design that is now far off the estimate
+    assert lr.learned() is not None
+    far = Learner(ls, HoverThrustEstimator(ls, AIRFRAME))
+    _hover(far.estimator, 1.6, 30.0)
+    assert far.learned().scale == ls.scale_range[1]  # the loop is designed for at most the range's end
+
+
+def test_the_adapted_airframe_carries_the_learned_mass_and_the_detector_reports_the_file_thrust():
+    assert adapted_airframe(AIRFRAME, 1.0) is AIRFRAME
+    af = adapted_airframe(AIRFRAME, 1.12)
+    assert af.mass_kg == pytest.approx(1.12 * AIRFRAME.mass_kg) and af.thrust_coeff_n_s2 == AIRFRAME.thrust_coeff_n_s2
+    md = ModelDetector(SETTINGS.detection.model, AIRFRAME)
+    w = AIRFRAME.hover_motor_speed_quad_rad_s / AIRFRAME.motor_speed_max_rad_s
+    md.on_outputs(0.0, [w] * 4)
+    md.on_imu(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81))
+    md.on_imu(0.01, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81))
+    st = md.state
+    assert st.dt_s == pytest.approx(0.01) and st.specific_force_z_m_s2 == -9.81
+    assert st.thrust_n == pytest.approx(AIRFRAME.mass_kg * AIRFRAME.gravity_m_s2, rel=1e-9)  # the file's hover
+
+
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        (
+            "scale_range",
+            [1.05, 1.3],
+            r"learning.scale_range = \[1.05, 1.3\] does not hold 1 \(allowed: \[lo, hi\] with lo < 1 < hi\)",
+        ),
+        ("specific_force_sd_m_s2", 0.0, r"learning.specific_force_sd_m_s2 = 0.0"),
+        ("min_judged_s", -1.0, r"learning.min_judged_s = -1.0"),
+        ("hover_thrust_gain", 1.0, r"hover_thrust_gain"),
+    ],
+)
+def test_bad_learning_settings_are_named(key, value, match):
+    good = dataclasses.asdict(SETTINGS.learning)
+    with pytest.raises(ConfigError, match=match):
+        from_dict(LearningSettings, {**good, key: value}, "failsafe.toml", prefix="learning.")
