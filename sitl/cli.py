@@ -373,11 +373,17 @@ def cmd_montecarlo(args) -> int:
         Path(args.plots) if args.plots else None,
         loopback=args.loopback,
         bound=args.bound,
+        model_error=args.model_error,
+        model=args.model,
     )
     lo, hi = r["wilson95"]
     print(
         f"survived {r['survived']}/{r['runs']} = {100 * r['survival_rate']:.1f} % (Wilson 95 %: {100 * lo:.1f}-{100 * hi:.1f} %)"
     )
+    for name, hl in r["heavier_lighter"].items():
+        lo, hi = hl["wilson95"]
+        print(f"  {name} (needs {'>=' if name == 'heavier' else '<'} the file's thrust per weight): {hl['survived']}/{hl['runs']} = "
+              f"{100 * hl['survival_rate']:.1f} % (Wilson 95 %: {100 * lo:.1f}-{100 * hi:.1f} %)")  # fmt: skip
     for c in r["costliest"][:8]:
         print(
             f"  {c['factor']} {c['bin']}: {100 * c['rate']:.0f} % of {c['runs']} ({c['excess_crashes']:+.1f} crashes vs the overall rate)"
@@ -697,6 +703,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="K",
         help="solve the optimal-control bound for K of the drawn cases: which were survivable, and the loop's survival of those",
+    )
+    sp.add_argument(
+        "--model-error",
+        choices=("shipped", "wide"),
+        default="shipped",
+        help="the plant against the daemon's file: shipped (mass +-10 %%, inertia +-20 %%, lag known) or wide (mass and "
+        "thrust coefficient +-15 %%, inertia +-25 %%, lag +-50 %%; every other factor drawn as before)",
+    )
+    sp.add_argument(
+        "--model",
+        choices=("file", "learned", "plant"),
+        default="file",
+        help="what the loop is designed on: the airframe file, the file with the hover thrust the daemon learns "
+        "before the failure (6 s of healthy flight), or the plant itself (a perfect model)",
     )
     sp.set_defaults(func=cmd_montecarlo)
 

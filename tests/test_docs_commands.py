@@ -179,7 +179,12 @@ REGISTRY = [
     Entry(
         "sitl montecarlo",
         ("tests/test_montecarlo.py::test_cli_writes_report_plots_and_rejects_bad_runs",),
-        without=("--dask", "--bound"),
+        without=("--dask", "--bound", "--model-error"),
+    ),
+    Entry(
+        "sitl montecarlo",
+        ("tests/test_montecarlo.py::test_cli_flies_the_wide_model_error_with_the_learned_model_as_a_fresh_process",),
+        needs=("--model-error",),
     ),
     Entry("sitl montecarlo", ("tests/test_montecarlo.py::test_cli_bound_says_which_cases_were_survivable",), needs=("--bound",)),
     Entry("sitl min-altitude", ("tests/test_readme_commands.py::test_sitl_min_altitude_from_the_bound",), needs=("--bound",)),

@@ -11,7 +11,17 @@ from pathlib import Path
 
 import pytest
 
-from sitl.analysis.montecarlo import build_report, by_factor, campaign, draw_case, run_case, wilson, write_failed
+from sitl.analysis.montecarlo import (
+    build_report,
+    build_scenario,
+    by_factor,
+    campaign,
+    draw_case,
+    run_case,
+    scenario_dict,
+    wilson,
+    write_failed,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 SITL = Path(sys.executable).parent / "sitl"
@@ -223,3 +233,65 @@ def test_cli_bound_says_which_cases_were_survivable(tmp_path):
         [str(SITL), "montecarlo", "--runs", "2", "--bound", "3", "--report", str(report)], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "bound = 3 is out of range (allowed: 0..2 (at most --runs))" in bad.stderr, bad.stderr
+
+
+WIDE_KEYS = (
+    "mass_scale",
+    "thrust_coeff_scale",
+    "inertia_scale",
+    "lag_up_scale",
+    "lag_down_scale",
+    "hover_thrust_scale",
+    "model_error",
+)
+
+
+def test_wide_model_error_redraws_only_the_plant_and_is_flown_as_drawn():
+    """Issue 18: --model-error wide draws mass and thrust coefficient +-15 %, inertia +-25 % and the lag +-50 % from a
+    second stream; every other factor is the shipped draw's, and the scenario's plant carries them."""
+    for i in range(20):
+        a, b = draw_case(2026, i), draw_case(2026, i, "wide")
+        same = {k: v for k, v in a.items() if k not in WIDE_KEYS}
+        assert same == {k: v for k, v in b.items() if k not in WIDE_KEYS}
+        assert 0.85 <= b["mass_scale"] <= 1.15 and 0.85 <= b["thrust_coeff_scale"] <= 1.15
+        assert all(0.75 <= v <= 1.25 for v in b["inertia_scale"]) and 0.5 <= b["lag_up_scale"] <= 1.5
+        assert b["hover_thrust_scale"] == pytest.approx(b["mass_scale"] / b["thrust_coeff_scale"])
+        assert a["thrust_coeff_scale"] == 1.0 and a["lag_up_scale"] == a["lag_down_scale"] == 1.0
+    c = draw_case(2026, 3, "wide")
+    sc = build_scenario(scenario_dict(c, 2026, 0.03))
+    tau = c["motor_time_constant_s"]
+    assert sc.mismatch.thrust_coeff_scale == c["thrust_coeff_scale"] and sc.mismatch.mass_scale == c["mass_scale"]
+    assert sc.mismatch.motor_time_constant_up_s == pytest.approx(tau * c["lag_up_scale"])
+    assert sc.mismatch.motor_time_constant_down_s == pytest.approx(tau * c["lag_down_scale"])
+    assert sc.actuation.motor_time_constant_up_s == tau  # the daemon's file keeps the drawn lag
+    with pytest.raises(ValueError, match="model_error = 'huge' is not one of"):
+        draw_case(1, 0, "huge")
+
+
+@pytest.mark.slow
+def test_a_learned_model_is_what_the_estimator_finds_in_the_plant(tmp_path):
+    """--model learned: the loop is designed on the file with the hover thrust the daemon's estimator learns in the
+    case's plant (6 s of hover in its wind) -- within 3 % of the truth here -- and --model plant on the plant."""
+    learned = run_case(2026, 4, "wide", "learned")["row"]
+    assert learned["model"] == "learned"
+    assert learned["learned_hover_thrust_scale"] == pytest.approx(learned["hover_thrust_scale"], rel=0.03)
+    plant = run_case(2026, 4, "wide", "plant")["row"]
+    assert plant["model"] == "plant" and "learned_hover_thrust_scale" not in plant
+    with pytest.raises(ValueError, match="model = 'guess' is not one of"):
+        run_case(2026, 4, "wide", "guess")
+
+
+@pytest.mark.slow
+def test_cli_flies_the_wide_model_error_with_the_learned_model_as_a_fresh_process(tmp_path):
+    report = tmp_path / "mc" / "report.json"
+    cmd = [str(SITL), "montecarlo", "--runs", "2", "--seed", "2026", "--jobs", "1", "--model-error", "wide", "--model", "learned"]
+    r = subprocess.run([*cmd, "--report", str(report)], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "heavier (needs >= the file's thrust per weight)" in r.stdout and "lighter" in r.stdout
+    data = json.loads(report.read_text())
+    assert data["model_error"] == "wide" and data["model"] == "learned"
+    hl = data["heavier_lighter"]
+    assert hl["heavier"]["runs"] + hl["lighter"]["runs"] == 2
+    assert all("learned_hover_thrust_scale" in c for c in data["cases"])
+    bad = subprocess.run([*cmd[:-1], "perfect", "--report", str(report)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--model: invalid choice: 'perfect'" in bad.stderr

@@ -238,6 +238,7 @@ class LearningSettings:
     hover_thrust_process_sd_per_sqrt_s: float = spec(ge=0.0, le=1.0, unit="1/sqrt(s)", default=0.002)
     specific_force_sd_m_s2: float = spec(gt=0.0, le=100.0, unit="m/s^2", default=1.0)
     min_specific_force_m_s2: float = spec(ge=0.0, le=30.0, unit="m/s^2", default=4.0)
+    max_horizontal_speed_m_s: float = spec(ge=0.0, le=50.0, unit="m/s", default=3.0)
     gate_sd: float = spec(gt=0.0, le=100.0, default=5.0)
     min_judged_s: float = spec(ge=0.0, le=600.0, unit="s", default=5.0)
     redesign_sd: float = spec(ge=0.0, le=100.0, default=3.0)

@@ -556,7 +556,9 @@ class DaemonCore:
         judge = self.machine.height_below_model_min_m() is None
         for det in self.detector.on_imu(time_s, gyro, specific_force, judge=judge):
             self._on_detection(det, now_s)
-        if self.learner is not None and judge and self.machine.phase is Phase.MONITORING:
+        last = self.machine.last_sample
+        slow = last is not None and math.hypot(*last.state.vel_ned_m_s[:2]) <= self.s.learning.max_horizontal_speed_m_s
+        if self.learner is not None and judge and slow and self.machine.phase is Phase.MONITORING:
             st = self.detector.model.state
             if (
                 st.time_s == time_s

@@ -49,6 +49,7 @@ class Flight:
     gust_sd_m_s: float = 0.0
     mass_scale: float = 1.0
     inertia_scale: float = 1.0
+    thrust_coeff_scale: float = 1.0
     motor_time_constant_up_s: float | None = None  # the plant's, when it differs from the model's
     motor_time_constant_down_s: float | None = None
     gyro_sd_rad_s: float = GYRO_SD_RAD_S
@@ -77,6 +78,7 @@ class Harness:
         self.plant_af = Mismatch(
             mass_scale=flight.mass_scale,
             inertia_scale=(flight.inertia_scale,) * 3,
+            thrust_coeff_scale=flight.thrust_coeff_scale,
             motor_time_constant_up_s=flight.motor_time_constant_up_s,
             motor_time_constant_down_s=flight.motor_time_constant_down_s,
         ).plant_airframe(model)
@@ -198,6 +200,26 @@ def failure_case(
         "false_alarms": len(false_alarms),
         "evidence": d.evidence,
     }
+
+
+def learned_hover_thrust(
+    model, gains, settings, learning, flight: Flight, seed: int, vel_ned_m_s=(0.0, 0.0, 0.0), seconds: float = 6.0
+):
+    """What the daemon's hover-thrust estimator (failsafe/core/learning.py) learns in ``seconds`` of healthy flight at
+    ``vel_ned_m_s``, from the model detector's file-predicted thrust and the noisy IMU, as the daemon feeds it (not
+    faster than learning.max_horizontal_speed_m_s)."""
+    from failsafe.core.learning import HoverThrustEstimator, Learner
+
+    h = Harness(model, gains, settings, flight, seed, vel_ned_m_s=vel_ned_m_s)
+    lr = Learner(learning, HoverThrustEstimator(learning, model))
+    p0, v = np.array((0.0, 0.0, -20.0)), np.array(vel_ned_m_s, float)
+    for k in range(int(round(seconds / h.dt))):
+        h.step(tuple(p0 + v * k * h.dt), tuple(v))
+        st = h.detector.state
+        slow = math.hypot(*h.plant.x[X_VEL : X_VEL + 2]) <= learning.max_horizontal_speed_m_s
+        if slow and st.judged and abs(st.time_s - (k + 1) * h.dt) < 1e-9:
+            lr.estimator.update(st.dt_s, st.thrust_n, st.specific_force_z_m_s2)
+    return lr.learned(), lr.estimator.estimate()
 
 
 def reached(pos_ned_m, target_ned_m, within_m: float = 0.5) -> bool:

@@ -90,8 +90,16 @@ def case_seed(seed: int, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed, spawn_key=(index,))
 
 
-def draw_case(seed: int, index: int) -> dict:
-    """The case of run ``index``: every factor, drawn from its own seed."""
+MODEL_ERRORS = ("shipped", "wide")
+MODELS = ("file", "learned", "plant")
+
+
+def draw_case(seed: int, index: int, model_error: str = "shipped") -> dict:
+    """The case of run ``index``: every factor, drawn from its own seed.  ``model_error = "wide"`` (issue 18) draws
+    the plant against the daemon's file again, from a second stream (so every other factor stays the same):
+    mass +-15 %, thrust coefficient +-15 %, inertia +-25 % per axis and the motor lag up and down +-50 %."""
+    if model_error not in MODEL_ERRORS:
+        raise ValueError(f"model_error = {model_error!r} is not one of {MODEL_ERRORS}")
     rng = np.random.default_rng(case_seed(seed, index))
     c: dict = {"index": index}
     c["frame"] = str(rng.choice(["+", "x"]))
@@ -130,7 +138,24 @@ def draw_case(seed: int, index: int) -> dict:
     c["imu_hz"] = float(rng.choice([100.0, 250.0]))
     c["noise_seed"] = int(rng.integers(0, 2**32 - 1))
     c["detector_seed"] = int(rng.integers(0, 2**31 - 1))
+    c["model_error"] = model_error
+    c["thrust_coeff_scale"] = 1.0
+    c["lag_up_scale"] = c["lag_down_scale"] = 1.0  # the plant's motor lag over the file's (the model's)
+    if model_error == "wide":
+        r2 = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index, 1)))
+        c["mass_scale"] = float(r2.uniform(0.85, 1.15))
+        c["thrust_coeff_scale"] = float(r2.uniform(0.85, 1.15))
+        c["inertia_scale"] = [float(v) for v in r2.uniform(0.75, 1.25, 3)]
+        c["lag_up_scale"] = float(r2.uniform(0.5, 1.5))
+        c["lag_down_scale"] = float(r2.uniform(0.5, 1.5))
+    # what the vehicle needs of the file's thrust per newton of the file's weight: what learning can find
+    c["hover_thrust_scale"] = c["mass_scale"] / c["thrust_coeff_scale"]
     return c
+
+
+def _plant_lag(c: dict) -> tuple[float, float]:
+    tau = c["motor_time_constant_s"]
+    return tau * c.get("lag_up_scale", 1.0), tau * c.get("lag_down_scale", 1.0)
 
 
 # ---- detection latency ---------------------------------------------------------------
@@ -166,6 +191,9 @@ def detection_latency(c: dict) -> tuple[float, str]:
         gust_sd_m_s=c["gust_sd_m_s"],
         mass_scale=c["mass_scale"],
         inertia_scale=float(np.mean(c["inertia_scale"])),
+        thrust_coeff_scale=c.get("thrust_coeff_scale", 1.0),
+        motor_time_constant_up_s=_plant_lag(c)[0],
+        motor_time_constant_down_s=_plant_lag(c)[1],
         loss_fraction=c["link_loss"],
     )
     r = failure_case(
@@ -221,7 +249,7 @@ def scenario_dict(c: dict, seed: int, reaction_delay_s: float, base: Path = SCEN
             "att_variance_rad2": noise.att_variance_rad2,
             "omega_variance_rad2_s2": noise.omega_variance_rad2_s2,
         },
-        "mismatch": {"mass_scale": c["mass_scale"], "inertia_scale": c["inertia_scale"]},
+        "mismatch": _mismatch(c),
         "actuation": {
             "motor_time_constant_up_s": c["motor_time_constant_s"],
             "motor_time_constant_down_s": c["motor_time_constant_s"],
@@ -240,6 +268,37 @@ def scenario_dict(c: dict, seed: int, reaction_delay_s: float, base: Path = SCEN
     }
 
 
+def _mismatch(c: dict) -> dict:
+    m = {"mass_scale": c["mass_scale"], "inertia_scale": c["inertia_scale"]}
+    if c.get("thrust_coeff_scale", 1.0) != 1.0:
+        m["thrust_coeff_scale"] = c["thrust_coeff_scale"]
+    if (c.get("lag_up_scale", 1.0), c.get("lag_down_scale", 1.0)) != (1.0, 1.0):
+        m["motor_time_constant_up_s"], m["motor_time_constant_down_s"] = _plant_lag(c)
+    return m
+
+
+def learned_scale(c: dict) -> tuple[float, float]:
+    """(designed-for scale, its sd): what the daemon's estimator learns in the case's plant before the failure
+    (sitl.analysis.detector_study.learned_hover_thrust: 6 s of the flight's hover after its take-off, in the case's
+    wind, with its IMU and link loss; faster flight is not learned from), held to learning.scale_range as the daemon
+    holds it."""
+    from sitl.analysis.detector_study import Flight, learned_hover_thrust
+
+    settings, sitl_cfg, frames = _configs()
+    gains = dataclasses.replace(sitl_cfg.autopilot, max_vel_xy_m_s=12.0)
+    af = frames[c["frame"]]
+    tau = c["motor_time_constant_s"]
+    af = dataclasses.replace(af, motor_time_constant_up_s=tau, motor_time_constant_down_s=tau)
+    up, down = _plant_lag(c)
+    fl = Flight(imu_hz=c["imu_hz"], wind_ned_m_s=tuple(c["wind_ned_m_s"]), gust_sd_m_s=c["gust_sd_m_s"],
+                mass_scale=c["mass_scale"], inertia_scale=float(np.mean(c["inertia_scale"])),
+                thrust_coeff_scale=c.get("thrust_coeff_scale", 1.0), motor_time_constant_up_s=up,
+                motor_time_constant_down_s=down, loss_fraction=c["link_loss"])  # fmt: skip
+    told, est = learned_hover_thrust(af, gains, settings.detection.model, settings.learning, fl, c["detector_seed"] + 1)
+    lo, hi = settings.learning.scale_range
+    return (min(max(est.scale, lo), hi) if told is not None else 1.0), est.sd
+
+
 def build_scenario(data: dict, base: Path = SCENARIO_DIR):
     from sitl.harness.scenario import Scenario
 
@@ -251,17 +310,27 @@ def build_scenario(data: dict, base: Path = SCENARIO_DIR):
 # ---- one run -------------------------------------------------------------------------------
 
 
-def run_case(seed: int, index: int) -> dict:
-    """Draw, detect and fly run ``index``; its row of the report (no wall-clock values)."""
+def run_case(seed: int, index: int, model_error: str = "shipped", model: str = "file") -> dict:
+    """Draw, detect and fly run ``index``; its row of the report (no wall-clock values).  ``model``: what the
+    daemon's loop is designed on: the airframe ``file``, the file with the hover thrust it ``learned`` before the
+    failure (:func:`learned_scale`), or the ``plant`` itself (the ideal a perfect model would give)."""
     from sitl.harness.offline import run_offline
 
-    c = draw_case(seed, index)
+    if model not in MODELS:
+        raise ValueError(f"model = {model!r} is not one of {MODELS}")
+    c = draw_case(seed, index, model_error)
     latency, source = detection_latency(c)
     reaction = round(latency + c["link_delay_s"] + ENGAGEMENT_S, 3)
     reaction = min(reaction, 1.0)
     data = scenario_dict(c, seed, reaction)
     row = {k: v for k, v in c.items() if not isinstance(v, list)}
-    row.update(detection_latency_s=latency, detection_source=source, reaction_delay_s=reaction)
+    row.update(detection_latency_s=latency, detection_source=source, reaction_delay_s=reaction, model=model)
+    if model == "learned":
+        scale, sd = learned_scale(c)
+        data["learned_hover_thrust_scale"] = round(scale, 4)
+        row.update(learned_hover_thrust_scale=round(scale, 4), learned_hover_thrust_sd=round(sd, 4))
+    elif model == "plant":
+        data["design_model"] = "plant"
     try:
         report, _ = run_offline(build_scenario(data))
     except Exception as exc:  # noqa: BLE001 - a case the runner cannot fly is a failed case, reported, not a lost campaign
@@ -564,9 +633,10 @@ def map_runs(
     return [results[i] for i in range(len(arg_tuples))]
 
 
-def campaign(runs: int, seed: int, jobs: int | None = None, dask_address: str | None = None, progress: bool = True) -> list[dict]:
+def campaign(runs: int, seed: int, jobs: int | None = None, dask_address: str | None = None, progress: bool = True,
+             model_error: str = "shipped", model: str = "file") -> list[dict]:  # fmt: skip
     """Every run's result, in run order."""
-    return map_runs(run_case, [(seed, i) for i in range(runs)], jobs, dask_address, progress)
+    return map_runs(run_case, [(seed, i, model_error, model) for i in range(runs)], jobs, dask_address, progress)
 
 
 def bound_campaign(seed: int, indices: list[int], offline_rows: list[dict], jobs: int | None, progress: bool) -> list[dict]:
@@ -598,7 +668,11 @@ FACTORS = {
     "body_rate_rad_s": [0, 1, 2],
     "wind_m_s": [0, 2, 4, 6],
     "gust_sd_m_s": [0, 0.75, 1.5],
-    "mass_scale": [0.9, 1.0, 1.1],
+    "mass_scale": [0.85, 0.9, 1.0, 1.1, 1.15],
+    "hover_thrust_scale": [0.7, 0.9, 1.0, 1.1, 1.4],
+    "thrust_coeff_scale": [0.85, 1.0, 1.15],
+    "lag_up_scale": [0.5, 1.0, 1.5],
+    "lag_down_scale": [0.5, 1.0, 1.5],
     "motor_time_constant_s": [0.02, 0.03, 0.04, 0.05, 0.06],
     "link_delay_s": [0, 0.01, 0.02, 0.03],
     "link_loss": [0, 0.05, 0.1],
@@ -680,6 +754,18 @@ def cost(rows: list[dict], table: dict) -> list[dict]:
                 )
     ranked.sort(key=lambda r: (-r["excess_crashes"], r["factor"], r["bin"]))
     return ranked[:15]
+
+
+def heavier_lighter(rows: list[dict]) -> dict:
+    """Survival of the plants that need more of the file's thrust than the file says (hover_thrust_scale >= 1:
+    heavier, or weaker propellers) against the rest, with Wilson intervals."""
+    out = {}
+    for name, part in (("heavier", [r for r in rows if r["hover_thrust_scale"] >= 1.0]),
+                       ("lighter", [r for r in rows if r["hover_thrust_scale"] < 1.0])):  # fmt: skip
+        k = sum(r["survived"] for r in part)
+        out[name] = {"runs": len(part), "survived": k, "survival_rate": k / len(part) if part else math.nan,
+                     "wilson95": list(wilson(k, len(part)))}  # fmt: skip
+    return out
 
 
 def build_report(results: list[dict], seed: int, failed_paths: list[str]) -> dict:
@@ -794,13 +880,16 @@ def main_montecarlo(
     progress: bool = True,
     loopback: int = 0,
     bound: int = 0,
+    model_error: str = "shipped",
+    model: str = "file",
 ) -> dict:
     indices = loopback_indices(runs, loopback)
     bound_indices = loopback_indices(runs, bound)
-    results = campaign(runs, seed, jobs, dask_address, progress)
+    results = campaign(runs, seed, jobs, dask_address, progress, model_error, model)
     failed_dir = report_path.parent / f"{report_path.stem}_failed"
     failed = write_failed(results, failed_dir)
     report = build_report(results, seed, [os.path.relpath(p, report_path.parent) for p in failed])
+    report.update(model_error=model_error, model=model, heavier_lighter=heavier_lighter(report["cases"]))
     if indices:
         # after the offline pool has finished: a real-time run wants the cores to itself
         lb_dir = report_path.parent / f"{report_path.stem}_loopback"

@@ -20,6 +20,7 @@ import numpy as np
 from failsafe.control.controllers import VehicleState, make_controller
 from failsafe.control.planner import PEAK_VELOCITY_FACTOR, Line, Plan
 from failsafe.core.landing import replan
+from failsafe.core.learning import adapted_airframe
 from failsafe.model.airframe import Airframe
 from failsafe.model.record import FlightRecord
 from failsafe.model.resources import data_file
@@ -97,8 +98,10 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     vector at every control period in the air, before that period's command (``sitl bound``
     starts from the state at the engagement)."""
     wall0 = time.perf_counter()
-    model = sc.load_airframe()
-    plant_af = plant_airframe(model, sc)
+    file_af = sc.load_airframe()
+    plant_af = plant_airframe(file_af, sc)
+    # the loop and the plan are designed on what the daemon knows: the file with what it learned, or the plant
+    model = plant_af if sc.design_model == "plant" else adapted_airframe(file_af, sc.learned_hover_thrust_scale)
     gains = sc.load_gains()
     dt_c = sc.control_period_s
     n_sub = int(round(dt_c / sc.physics_dt_s))
@@ -125,11 +128,11 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
         full = Plan(plan.segments + [landing_descent(site, plant_af, sc)])
 
     st = sc.start
-    w_hover = model.hover_motor_speed_birotor_rad_s
+    w_hover = file_af.hover_motor_speed_birotor_rad_s
     motors0 = [0.0] * 4
     if st.reaction_delay_s > 0.0:
         # healthy hover before the failure: three motors at the quad hover command
-        wq = model.hover_motor_speed_quad_rad_s
+        wq = file_af.hover_motor_speed_quad_rad_s
         motors0 = [wq] * 4
         motors0[sc.failed_motor - 1] = 0.0
         coasting = st.failure_kind == "motor_off"
@@ -146,7 +149,7 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     ground = Ground(plant_af, sc.touchdown.ground_down_m)
     env = sc.wind.environment(ground.ground_down_m)
     if st.reaction_delay_s > 0.0 and coasting:
-        state0.motor_speed_rad_s[sc.failed_motor - 1] = model.hover_motor_speed_quad_rad_s
+        state0.motor_speed_rad_s[sc.failed_motor - 1] = file_af.hover_motor_speed_quad_rad_s
     plant = Plant(plant_af, state0, gyroscopics=sc.gyroscopics, env=env, dt_s=sc.physics_dt_s)
     if st.reaction_delay_s > 0.0 and coasting:  # it coasts down with the spin-down lag
         apply_health(plant, [UNDRIVEN if i == sc.failed_motor - 1 else None for i in range(4)])

@@ -178,6 +178,10 @@ class Scenario:
     plan_source: str = spec(choices=("file", "daemon"), default="file")
     noise: StateNoise = spec(default=StateNoise())
     mismatch: Mismatch = spec(default=Mismatch())
+    # what the daemon designs its loop on: the airframe file with the mass its hover-thrust estimator learned
+    # (failsafe/core/learning.py; 1: the file as it is), or "plant": the plant exactly (a study's ideal)
+    learned_hover_thrust_scale: float = spec(ge=0.5, le=2.0, default=1.0)
+    design_model: str = spec(choices=("file", "plant"), default="file")
     actuation: ActuationSpec = spec(default=ActuationSpec())
     wind: WindConfig = spec(default=WindConfig())
     max_acceleration_m_s2: float = spec(gt=0.0, le=50.0, unit="m/s^2", default=3.0)
