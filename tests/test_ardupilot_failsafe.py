@@ -69,6 +69,22 @@ def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle, motor):
     assert sitl_state["touchdowns"][-1]["outcome"] == "landed", sitl_state["touchdowns"][-1]
 
 
+def test_daemon_lands_real_arducopter_twelve_percent_heavier_than_its_file(vehicle):
+    """Issue 18: the physics flies the airframe 12 % heavier (the backend's ``mass`` request); ArduCopter and the daemon
+    keep paper_x.  The daemon learns it while monitoring, and the landing after motor 1's failure lands."""
+    sitl, gcs = vehicle
+    assert sitl.backend_request({"cmd": "mass", "mass_scale": 1.12})["ok"]
+    try:
+        r = fly_failure(sitl, gcs, 1, hover_s=8.0, name="heavier")
+    finally:
+        sitl.backend_request({"cmd": "mass", "mass_scale": 1.0})
+    FIGURES.append({"case": "12 % heavier", **r})
+    assert r["learned_hover_thrust_scale"] == pytest.approx(1.12, rel=0.03), r
+    assert r["detected_motor"] == 1 and r["daemon_aborted"] is None, r
+    assert r["touchdown_speed_m_s"] <= 0.5 and r["touchdown_distance_m"] <= 0.5 and r["touchdown_tilt_deg"] <= 30.0, r
+    assert sitl.truth()["touchdowns"][-1]["outcome"] == "landed"
+
+
 def test_a_chipped_propeller_is_reported_weak_and_never_engaged_on_real_arducopter(vehicle):
     """Issue 20: degraded is not failed.  Motor 1's propeller loses 20 % of its thrust in a GUIDED hover of the real
     ArduCopter: it flies on as a quad, and the daemon warns the GCS of a weak motor (its estimated loss about 0.2)

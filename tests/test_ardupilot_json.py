@@ -195,6 +195,32 @@ def test_a_chipped_propeller_scales_its_thrust_and_drag_and_is_refused_out_of_ra
     assert "motor = 7 out of range" in control_reply(core, {"cmd": "motor", "motor": 7, "thrust_scale": 0.9}, {}, ())["error"]
 
 
+def test_a_heavier_plant_than_its_file_falls_faster_at_the_same_outputs_and_is_refused_out_of_range(cfg):
+    """The backends' ``mass`` request: the plant's mass over its file's from now on (the autopilot and the daemon keep
+    the file); it outlives a reset, and an out-of-range or non-number scale is refused by name."""
+    from sitl.backends.backend_io import control_reply
+    from sitl.model.physics import P_MASS
+
+    core = quiet_core(cfg)
+    core.handle(packet(0))
+    af = core.physics.af
+    reply = control_reply(core, {"cmd": "mass", "mass_scale": 1.12}, {}, ())
+    assert reply["ok"] and reply["mass_kg"] == pytest.approx(1.12 * af.mass_kg)
+    assert core.physics.plant.p[P_MASS] == pytest.approx(1.12 * af.mass_kg)
+    core.physics.reset()
+    assert core.physics.plant.p[P_MASS] == pytest.approx(1.12 * af.mass_kg)
+    for bad, match in (
+        (0.4, r"mass_scale = 0.4 out of range \(allowed: 0.5..2\)"),
+        ("x", "mass_scale = 'x'"),
+        (None, "mass_scale = None"),
+    ):
+        assert re.search(match, control_reply(core, {"cmd": "mass", "mass_scale": bad}, {}, ())["error"])
+    assert (
+        "'mass'" not in control_reply(core, {"cmd": "weigh"}, {}, ())["error"]
+        and "mass" in control_reply(core, {"cmd": "weigh"}, {}, ())["error"]
+    )
+
+
 def test_motor_lag_from_the_airframe_reaches_the_rotors(cfg):
     af = cfg.load_airframe()
     lag_fields = {f.name for f in dataclasses.fields(af)} & {"motor_time_constant_s", "motor_time_constant_up_s"}

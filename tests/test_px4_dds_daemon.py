@@ -66,3 +66,24 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     assert r["vehicle_config"] is not None and r["vehicle_config"]["event"] == "vehicle_config_checked", r["vehicle_config"]
     assert r["ok"], (f"landing acceptance not met on PX4: {r['touchdown_speed_m_s']:.2f} m/s, {r['touchdown_tilt_deg']:.0f} deg, "
                      f"{r['touchdown_distance_m']:.2f} m ({r['touchdown_outcome']}), {r['rest_tilt_deg']:.0f} deg at rest")  # fmt: skip
+
+
+def test_daemon_px4_dds_lands_a_plant_twelve_percent_heavier_than_its_file(px4, mavsdk_system, companion_port):
+    """Issue 18: the physics flies the airframe 12 % heavier (the simulator's ``mass`` request); PX4 and the daemon
+    keep paper_x.  The daemon learns it while monitoring, and the landing after motor 1's failure lands."""
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    tel, act = TelemetryAsync(mavsdk_system), ActionAsync(mavsdk_system)
+    assert px4.sim_request({"cmd": "mass", "mass_scale": 1.12})["ok"]
+    try:
+        r = fly_dds_failure(
+            px4, lambda _name, alt_m: asyncio.run(mavsdk_takeoff(tel, act, alt_m)), companion_port, 1, hover_s=8.0
+        )
+    finally:
+        px4.sim_request({"cmd": "mass", "mass_scale": 1.0})
+    print("PX4 DDS daemon flight, 12 % heavier:", json.dumps(r))
+    assert r["learned_hover_thrust_scale"] == pytest.approx(1.12, rel=0.03), r
+    assert r["detected_motor"] == 1 and r["daemon_aborted"] is None, r
+    assert r["ok"], (f"landing acceptance not met on PX4: {r['touchdown_speed_m_s']:.2f} m/s, {r['touchdown_tilt_deg']:.0f} deg, "
+                     f"{r['touchdown_distance_m']:.2f} m ({r['touchdown_outcome']}), {r['rest_tilt_deg']:.0f} deg at rest")  # fmt: skip

@@ -142,7 +142,8 @@ def answer_control(ctrl: socket.socket, handle, drain_events, log) -> None:
 def control_reply(core: ExternalBackend, req: dict, io_status: dict, own: tuple[str, ...]) -> dict:
     """The control port's requests both backends answer: ``status`` (the core's, the wall clock's
     ``mono_ns`` and the I/O's ``io_status``) and ``motor`` (fail or restore an airframe motor in the
-    physics) and ``wind``; any other is an error naming these and the backend's ``own``."""
+    physics), ``wind`` and ``mass`` (the plant's mass over its file's); any other is an error naming these and the
+    backend's ``own``."""
     cmd = req.get("cmd")
     if cmd == "status":
         return {**core.status(), "mono_ns": time.monotonic_ns(), **io_status}
@@ -165,7 +166,13 @@ def control_reply(core: ExternalBackend, req: dict, io_status: dict, own: tuple[
         except (TypeError, ValueError) as exc:
             return {"error": str(exc)}
         return {"ok": True, "sim_time_s": core.t_s}
-    return {"error": f"cmd = {cmd!r} (allowed: {', '.join(('status', 'motor', 'wind') + own)})"}
+    if cmd == "mass":  # a plant heavier or lighter than the file the autopilot and the daemon have
+        try:
+            core.set_mass_scale(req.get("mass_scale"))
+        except ValueError as exc:
+            return {"error": str(exc)}
+        return {"ok": True, "mass_kg": core.physics.af.mass_kg * core.physics.mass_scale, "sim_time_s": core.t_s}
+    return {"error": f"cmd = {cmd!r} (allowed: {', '.join(('status', 'motor', 'wind', 'mass') + own)})"}
 
 
 def run_backend(args, core: ExternalBackend, serve, bind: tuple[str, int], banner: str, log) -> int:

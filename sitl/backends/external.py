@@ -28,7 +28,7 @@ from failsafe.model.resources import resolve
 from failsafe.model.specs import ConfigError, spec
 from sitl.model.config import SitlConfig, load_sitl_config
 from sitl.model.failures import MOTOR_OFF, apply_health
-from sitl.model.physics import X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
+from sitl.model.physics import P_MASS, X_MOTOR, X_OMEGA, X_POS, X_QUAT, X_VEL, Plant, State
 from sitl.model.sensors import MeanAcceleration
 from sitl.model.start import resting_state
 from sitl.model.touchdown import AirborneTracker, Ground, Touchdown
@@ -61,6 +61,7 @@ class ExternalPhysics:
         self.ground = Ground(airframe, self.ground_down_m)
         self.failed = [False] * 4
         self.thrust_scale = [1.0] * 4  # a chipped propeller or a weak motor: its thrust and drag torque scaled
+        self.mass_scale = 1.0  # the plant's mass over its airframe file's
         self.counters: dict[str, int] = {"frames": 0}
         self.touchdowns: list[dict] = []
         self.events: list[str] = []
@@ -73,6 +74,7 @@ class ExternalPhysics:
         af, sitl = self.af, self.sitl
         state = resting_state(af, self.ground_down_m, self.env.contact_stiffness_n_m)
         self.plant = Plant(af, state, gyroscopics=sitl.vehicle.gyroscopics, env=self.env)
+        self.plant.p[P_MASS] = af.mass_kg * self.mass_scale
         self._apply_health()
         streams = np.random.SeedSequence(self.seed).spawn(max(GUST_STREAM, self.noise_stream) + 1)
         self.noise_rng = np.random.default_rng(streams[self.noise_stream])
@@ -113,6 +115,15 @@ class ExternalPhysics:
 
     def _apply_health(self) -> None:
         apply_health(self.plant, [MOTOR_OFF if f else None for f in self.failed], thrust_scale=self.thrust_scale)
+
+    def set_mass_scale(self, scale: float) -> None:
+        """The plant's mass over its airframe file's from now on (a payload, a battery the file does not know):
+        the autopilot and the daemon keep their files."""
+        if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0.5 <= scale <= 2.0):
+            raise ValueError(f"mass_scale = {scale!r} out of range (allowed: 0.5..2)")
+        self.mass_scale = float(scale)
+        self.plant.p[P_MASS] = self.af.mass_kg * self.mass_scale
+        self.events.append(f"t={self.t_s:.3f}s mass x{scale:g}")
 
     def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
         """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on; with ``gust_seed``
@@ -204,6 +215,9 @@ class ExternalBackend:
 
     def set_thrust_scale(self, motor: int, scale: float) -> None:
         self.physics.set_thrust_scale(motor, scale)
+
+    def set_mass_scale(self, scale: float) -> None:
+        self.physics.set_mass_scale(scale)
 
     def set_wind(self, wind_ned_m_s, gust_sd_m_s: float, gust_seed: int | None = None) -> None:
         """Change the mean wind (m/s, NED) and the gusts' standard deviation (m/s) from now on (``gust_seed``:

@@ -22,7 +22,7 @@ from failsafe.model.resources import data_file
 from failsafe.model.rotation import tilt_deg
 from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotError, ArduPilotSitl, find_arducopter
 from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
-from sitl.harness.metrics import judge_landing, touchdown_figures
+from sitl.harness.metrics import judge_landing, moved_site, touchdown_figures
 from sitl.harness.processes import Daemon
 
 DAEMON_CONFIG = data_file("failsafe", "failsafe_ardupilot.toml")
@@ -263,7 +263,9 @@ def fly_failure(
                 )
             time.sleep(0.05)
         td = sitl.truth()["touchdowns"][n_td]
-        out.update(touchdown_figures(td, site, out["failure_sim_s"]))
+        # to the site of the daemon's last plan (a vehicle that fell behind was planned again from where it was)
+        out.update(touchdown_figures(td, moved_site(site, [e for _, e in list(daemon.events)]), out["failure_sim_s"]))
+        out["touchdown_distance_from_failure_m"] = math.dist(td["pos_ned_m"][:2], site[:2])
         try:
             daemon.wait("done", 15.0)
             out["daemon_done"] = True
@@ -281,6 +283,10 @@ def fly_failure(
         ]
         out["motor_degraded"] = [{"motor": e.get("motor"), "lost": e.get("lost_thrust_fraction")}
                                  for _, e in list(daemon.events) if e.get("event") == "motor_degraded"]  # fmt: skip
+        learned = [e for _, e in list(daemon.events) if e.get("event") == "learned"]
+        out["learned_hover_thrust_scale"] = learned[-1]["hover_thrust_scale"] if learned else None  # the last before the failure
+        out["learned_hover_thrust_sd"] = learned[-1]["hover_thrust_scale_sd"] if learned else None
+        out["replans"] = sum(e.get("event") == "replanned" for _, e in list(daemon.events))
         conf = daemon.first("control_confirmed")
         out["engage_confirmed_ms"] = None if conf is None else conf[1].get("engage_time_ms")
         time.sleep(1.0)  # at rest: the daemon is done, the motors are stopped

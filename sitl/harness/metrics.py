@@ -81,6 +81,18 @@ def touchdown_figures(td: dict, site_ned_m, failure_sim_s: float | None) -> dict
     }
 
 
+def moved_site(site_ned_m, events) -> tuple:
+    """The landing site the daemon flew to: ``site_ned_m`` (where the motor failed, in the physics' frame) moved by
+    however far its last ``replanned`` site is from its first ``planned`` one (both in the autopilot's local NED
+    frame: a shift, no rotation, against the physics' own)."""
+    planned = next((e for e in events if e.get("event") == "planned"), None)
+    replanned = [e for e in events if e.get("event") == "replanned"]
+    if planned is None or not replanned:
+        return tuple(site_ned_m)
+    d = [b - a for a, b in zip(planned["site_ned_m"][:2], replanned[-1]["site_ned_m"][:2])]
+    return (site_ned_m[0] + d[0], site_ned_m[1] + d[1], *site_ned_m[2:])
+
+
 def judge_landing(out: dict, status: dict, touchdowns_before: int, motor: int) -> None:
     """Complete a runner's figures ``out`` with the vehicle at rest (``status``: the simulator's, after
     the daemon is done; ``touchdowns_before``: its touchdowns before the failure): the bounces after

@@ -9,6 +9,7 @@ the motors stop.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import deque
@@ -46,6 +47,17 @@ TIMEOUT_MARGIN_S = 10.0
 def plant_airframe(model: Airframe, sc: Scenario) -> Airframe:
     """The airframe the physics flies: the controller's model with the scenario's [mismatch]."""
     return sc.mismatch.plant_airframe(model)
+
+
+def plant_model(plant_af: Airframe) -> Airframe:
+    """The plant as a perfect model the loop can be designed on: the reduced-attitude design takes a symmetric
+    roll/pitch inertia (failsafe.control.design.arm_inertia_diag), so a plant's unequal Ix and Iy are given as
+    their mean."""
+    ix, iy, iz = plant_af.inertia_diag_kg_m2
+    if ix == iy:
+        return plant_af
+    m = 0.5 * (ix + iy)
+    return dataclasses.replace(plant_af, inertia_diag_kg_m2=(m, m, iz))
 
 
 def _sitl_config(path: Path):
@@ -101,7 +113,7 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
     file_af = sc.load_airframe()
     plant_af = plant_airframe(file_af, sc)
     # the loop and the plan are designed on what the daemon knows: the file with what it learned, or the plant
-    model = plant_af if sc.design_model == "plant" else adapted_airframe(file_af, sc.learned_hover_thrust_scale)
+    model = plant_model(plant_af) if sc.design_model == "plant" else adapted_airframe(file_af, sc.learned_hover_thrust_scale)
     gains = sc.load_gains()
     dt_c = sc.control_period_s
     n_sub = int(round(dt_c / sc.physics_dt_s))

@@ -19,6 +19,7 @@ both files when it stops.  MAVSDK talks to the onboard MAVLink link of instance 
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import shutil
 import signal
@@ -31,7 +32,7 @@ import time
 from pathlib import Path
 
 from failsafe.model.resources import data_file
-from sitl.harness.metrics import judge_landing, touchdown_figures
+from sitl.harness.metrics import judge_landing, moved_site, touchdown_figures
 from sitl.harness.processes import (
     ROOT,
     Child,
@@ -438,7 +439,13 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         span_s = (birotor[-1][1] - birotor[0][1]) * 1e-6 if len(birotor) > 1 else 0.0
         out["px4_outputs_hz"] = len(birotor) / span_s if span_s > 0 else None
         out["px4_output_changes_hz"] = changes / span_s if span_s > 0 else None
-        out.update(touchdown_figures(td, site, out["failure_sim_s"]))
+        # to the site of the daemon's last plan (a vehicle that fell behind was planned again from where it was)
+        out.update(touchdown_figures(td, moved_site(site, [e for _, e in list(daemon.events)]), out["failure_sim_s"]))
+        out["touchdown_distance_from_failure_m"] = math.dist(td["pos_ned_m"][:2], site[:2])
+        learned = [e for _, e in list(daemon.events) if e.get("event") == "learned"]
+        out["learned_hover_thrust_scale"] = learned[-1]["hover_thrust_scale"] if learned else None
+        out["learned_hover_thrust_sd"] = learned[-1]["hover_thrust_scale_sd"] if learned else None
+        out["replans"] = sum(e.get("event") == "replanned" for _, e in list(daemon.events))
         try:
             daemon.wait("done", 15.0)
             out["daemon_done"] = True
