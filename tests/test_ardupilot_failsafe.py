@@ -49,11 +49,8 @@ def vehicle():
             print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
 
 
-@pytest.mark.parametrize("motor", [1, 3])  # one motor of each opposite pair (docs/results.md has the 4-motor campaign)
-def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle, motor):
-    sitl, gcs = vehicle
-    r = fly_failure(sitl, gcs, motor)
-    FIGURES.append(r)
+def _acceptance(r: dict, motor: int, sitl) -> None:
+    """Issue 9's landing acceptance, from the physics, and the daemon's path through the script."""
     assert r["detected_motor"] == motor, r
     assert r["detection_latency_ms"] is not None and r["detection_latency_ms"] < 200.0, r
     assert r["engagement_latency_ms"] is not None and r["engagement_latency_ms"] < 50.0, r
@@ -69,20 +66,28 @@ def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle, motor):
     assert sitl_state["touchdowns"][-1]["outcome"] == "landed", sitl_state["touchdowns"][-1]
 
 
+def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle):
+    """Motor 1 (pair 1-2); motor 3 of the other pair flies below on a heavier plant (docs/results.md has the
+    4-motor campaign)."""
+    sitl, gcs = vehicle
+    r = fly_failure(sitl, gcs, 1)
+    FIGURES.append(r)
+    _acceptance(r, 1, sitl)
+
+
 def test_daemon_lands_real_arducopter_twelve_percent_heavier_than_its_file(vehicle):
     """Issue 18: the physics flies the airframe 12 % heavier (the backend's ``mass`` request); ArduCopter and the daemon
-    keep paper_x.  The daemon learns it while monitoring, and the landing after motor 1's failure lands."""
+    keep paper_x.  The daemon learns it while monitoring, and the landing after motor 3's failure (the other pair)
+    lands."""
     sitl, gcs = vehicle
     assert sitl.backend_request({"cmd": "mass", "mass_scale": 1.12})["ok"]
     try:
-        r = fly_failure(sitl, gcs, 1, hover_s=8.0, name="heavier")
+        r = fly_failure(sitl, gcs, 3, hover_s=8.0, name="heavier")
     finally:
         sitl.backend_request({"cmd": "mass", "mass_scale": 1.0})
     FIGURES.append({"case": "12 % heavier", **r})
     assert r["learned_hover_thrust_scale"] == pytest.approx(1.12, rel=0.03), r
-    assert r["detected_motor"] == 1 and r["daemon_aborted"] is None, r
-    assert r["touchdown_speed_m_s"] <= 0.5 and r["touchdown_distance_m"] <= 0.5 and r["touchdown_tilt_deg"] <= 30.0, r
-    assert sitl.truth()["touchdowns"][-1]["outcome"] == "landed"
+    _acceptance(r, 3, sitl)
 
 
 def test_a_chipped_propeller_is_reported_weak_and_never_engaged_on_real_arducopter(vehicle):

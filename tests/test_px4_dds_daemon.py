@@ -40,8 +40,7 @@ def companion_port(px4):
     return port
 
 
-@pytest.mark.parametrize("motor", [1, 4])  # one of each spin direction (motors 1+2 off: pair 3-4 flies; 4+3 off: 1-2)
-def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_system, companion_port, motor):
+def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_system, companion_port):
     """The daemon monitors from before takeoff on its own PX4 MAVLink instance (``mavlink start -m onboard``) and
     DDS; MAVSDK takes off to 5 m; the motor stops in our physics; the daemon detects it (model detector:
     HIGHRES_IMU + ACTUATOR_OUTPUT_STATUS), switches PX4 to OFFBOARD over MAVLink and flies the birotor over DDS
@@ -50,10 +49,12 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     Asserted: detection, the OFFBOARD switch, PX4 applying the daemon's ActuatorMotors (NaN on both stopped
     motors, seen in HIL_ACTUATOR_CONTROLS), the daemon's EKF2_DELAY_MAX check passed (PX4_PARAMS: 100 ms; the
     SITL default 200 ms crashed every landing, README "PX4 v1.16"), and the landing acceptance: <= 0.5 m/s,
-    <= 0.5 m from the site, <= 30 deg at touchdown and upright at rest, all from the physics."""
+    <= 0.5 m from the site, <= 30 deg at touchdown and upright at rest, all from the physics.  Motor 1 (motors 1+2
+    off: pair 3-4 flies); the other spin direction flies below on a heavier plant."""
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
+    motor = 1
     tel, act = TelemetryAsync(mavsdk_system), ActionAsync(mavsdk_system)
     r = fly_dds_failure(px4, lambda _name, alt_m: asyncio.run(mavsdk_takeoff(tel, act, alt_m)), companion_port, motor)
     print("PX4 DDS daemon flight:", json.dumps(r))
@@ -70,7 +71,8 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
 
 def test_daemon_px4_dds_lands_a_plant_twelve_percent_heavier_than_its_file(px4, mavsdk_system, companion_port):
     """Issue 18: the physics flies the airframe 12 % heavier (the simulator's ``mass`` request); PX4 and the daemon
-    keep paper_x.  The daemon learns it while monitoring, and the landing after motor 1's failure lands."""
+    keep paper_x.  The daemon learns it while monitoring, and the landing after motor 4's failure lands (the other
+    spin direction than the test above: 1+2 off flies pair 3-4, 4+3 off flies 1-2)."""
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
@@ -78,12 +80,14 @@ def test_daemon_px4_dds_lands_a_plant_twelve_percent_heavier_than_its_file(px4, 
     assert px4.sim_request({"cmd": "mass", "mass_scale": 1.12})["ok"]
     try:
         r = fly_dds_failure(
-            px4, lambda _name, alt_m: asyncio.run(mavsdk_takeoff(tel, act, alt_m)), companion_port, 1, hover_s=8.0
+            px4, lambda _name, alt_m: asyncio.run(mavsdk_takeoff(tel, act, alt_m)), companion_port, 4, hover_s=8.0
         )
     finally:
         px4.sim_request({"cmd": "mass", "mass_scale": 1.0})
     print("PX4 DDS daemon flight, 12 % heavier:", json.dumps(r))
     assert r["learned_hover_thrust_scale"] == pytest.approx(1.12, rel=0.03), r
-    assert r["detected_motor"] == 1 and r["daemon_aborted"] is None, r
+    assert r["detected_motor"] == 4 and r["daemon_aborted"] is None, r
+    assert r["applied_after_detection_sim_ms"] is not None and r["applied_after_detection_sim_ms"] < 60.0, r
+    assert r["dds_other_publisher"] is None and r["second_failure_out_of_scope"] is None, r
     assert r["ok"], (f"landing acceptance not met on PX4: {r['touchdown_speed_m_s']:.2f} m/s, {r['touchdown_tilt_deg']:.0f} deg, "
                      f"{r['touchdown_distance_m']:.2f} m ({r['touchdown_outcome']}), {r['rest_tilt_deg']:.0f} deg at rest")  # fmt: skip

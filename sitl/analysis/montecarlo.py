@@ -791,6 +791,10 @@ def build_report(results: list[dict], seed: int, failed_paths: list[str]) -> dic
         },
         "failed_cases": failed_paths,
         "cases": rows,
+        # what the runs drew and flew (each row says it too)
+        "model_error": rows[0].get("model_error", "shipped") if rows else "shipped",
+        "model": rows[0].get("model", "file") if rows else "file",
+        "heavier_lighter": heavier_lighter(rows),
     }
 
 
@@ -889,7 +893,6 @@ def main_montecarlo(
     failed_dir = report_path.parent / f"{report_path.stem}_failed"
     failed = write_failed(results, failed_dir)
     report = build_report(results, seed, [os.path.relpath(p, report_path.parent) for p in failed])
-    report.update(model_error=model_error, model=model, heavier_lighter=heavier_lighter(report["cases"]))
     if indices:
         # after the offline pool has finished: a real-time run wants the cores to itself
         lb_dir = report_path.parent / f"{report_path.stem}_loopback"
