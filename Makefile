@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/daemon.py
 	$(BIN)/python bench/model_detector.py
 	$(BIN)/python bench/pair_monitor.py
+	$(BIN)/python bench/learning.py
 	$(BIN)/python bench/montecarlo.py
 
 .PHONY: demo-ardupilot
