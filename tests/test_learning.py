@@ -101,3 +101,34 @@ def test_bad_learning_settings_are_named(key, value, match):
     good = dataclasses.asdict(SETTINGS.learning)
     with pytest.raises(ConfigError, match=match):
         from_dict(LearningSettings, {**good, key: value}, "failsafe.toml", prefix="learning.")
+
+
+@pytest.mark.parametrize(
+    "saved, used, logged",
+    [
+        (1.12, 1.12, "loop_redesigned"),
+        (5.0, 1.0, "resume_learned_refused"),
+        ("x", 1.0, "resume_learned_refused"),
+        (math.nan, 1.0, "resume_learned_refused"),
+        (None, 1.0, None),
+    ],
+)
+def test_a_restart_mid_landing_designs_for_the_hover_thrust_learned_before_it(saved, used, logged):
+    """The state file carries the learned hover thrust; a restarted daemon designs its loop for it (and bridges at
+    that weight), and a value out of learning.scale_range or not a number is refused by name, never used."""
+    from failsafe.control.controllers import load_gains
+    from failsafe.daemon import policy as p
+
+    gains = load_gains(SETTINGS.control.controller, SETTINGS.path(SETTINGS.control.gains))
+    resume = {"peer": ["127.0.0.1", 14580]} | ({} if saved is None else {"hover_thrust_scale": saved})
+    core = p.DaemonCore(SETTINGS, AIRFRAME, gains, now_s=0.0, connect="udpin://127.0.0.1:14540", resume=resume)
+    assert core.machine.hover_thrust_scale == used
+    assert core.machine.airframe.mass_kg == pytest.approx(AIRFRAME.mass_kg * used)
+    assert core.machine.controllers[2].airframe.mass_kg == pytest.approx(AIRFRAME.mass_kg * used)
+    logs = {a.name: a.fields for a in core.start(0.0) if isinstance(a, p.Log)}
+    if logged is None:
+        assert "loop_redesigned" not in logs and "resume_learned_refused" not in logs
+    else:
+        assert logged in logs, logs
+    if logged == "resume_learned_refused":
+        assert logs[logged]["hover_thrust_scale"] == repr(saved) and logs[logged]["allowed"] == "0.7..1.3"

@@ -240,6 +240,7 @@ class DaemonCore:
         self.resumed_landing = resume is not None
         self._out: list = []  # the actions of the call under way
         self._bundle: list[bytes] | None = None  # the frames of the machine batch under way (one datagram)
+        self._resume_note = self._resume_learned(resume)  # logged by start()
 
     # ---- the calls ------------------------------------------------------------------------------
     @property
@@ -264,6 +265,8 @@ class DaemonCore:
         self._log("started", version=__version__, connect=self.where, autopilot=self.s.link.autopilot, controller=self.s.control.controller,
                   airframe=self.airframe.name, signing=bool(self.s.link.signing_key), rate_hz=self.s.control.rate_hz,
                   lockstep=self.s.link.lockstep, tlog=tlog, phase=self.machine.phase.value)  # fmt: skip
+        if self._resume_note is not None:
+            self._log(self._resume_note[0], **self._resume_note[1])
         self._send(self.codec.heartbeat(dialect.MAV_STATE_ACTIVE))
         if self.peer is not None:
             self._request_streams()
@@ -846,16 +849,33 @@ class DaemonCore:
         t_usec = m.last_sample.time_usec if m.last_sample else 0
         data = {"phase": m.phase.value, "failed_motor": m.detection.motor if m.detection else None,
                 "off_motors": list(m.birotor.off_motors), "site_ned_m": list(m.landing.site_ned_m) if m.landing else None,
-                "peer": list(self.peer), "listen": [self.host, self.port],
+                "peer": list(self.peer), "listen": [self.host, self.port], "hover_thrust_scale": m.hover_thrust_scale,
                 "safe_override_hex": self.codec.override(t_usec, self._bridge_controls()).hex()}  # fmt: skip
         self._out.append(SaveState(data, changed))
         self._state_written_s = now_s
         self._state_phase = m.phase
 
+    def _resume_learned(self, resume: dict | None) -> tuple[str, dict] | None:
+        """A restart mid-landing designs the loop for the hover thrust learned before it (the state file's
+        ``hover_thrust_scale``); a value outside learning.scale_range, or not a number, is not used.  The log line
+        to say which (start() logs it)."""
+        scale = None if resume is None else resume.get("hover_thrust_scale")
+        if scale is None:
+            return None
+        lo, hi = self.s.learning.scale_range
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and lo <= scale <= hi):
+            return "resume_learned_refused", {"hover_thrust_scale": repr(scale), "allowed": f"{lo:g}..{hi:g}"}
+        m = self.machine
+        m.use_controllers(m.design_controllers(m.loop_delay_s, float(scale)), m.loop_delay_s, float(scale))
+        if self.learner is not None:
+            self.learner.designed_for = float(scale)
+        return "loop_redesigned", {"loop_delay_ms": round(m.loop_delay_s * 1e3, 1), "hover_thrust_scale": round(float(scale), 4),
+                                   "why": "resumed"}  # fmt: skip
+
     def _bridge_controls(self) -> tuple:
         """The saved command for a restart: both running rotors equal at ``resume.bridge_thrust_fraction``
-        of the weight (the machine's safe descent, at another thrust)."""
-        af, b = self.airframe, self.machine.birotor
+        of the weight (the machine's safe descent, at another thrust), the learned weight."""
+        af, b = self.machine.airframe, self.machine.birotor
         w = math.sqrt(self.s.resume.bridge_thrust_fraction * af.mass_kg * af.gravity_m_s2 / (2.0 * af.thrust_coeff_n_s2))
         speeds = [0.0] * 4
         speeds[b.plus_motor - 1] = speeds[b.minus_motor - 1] = w

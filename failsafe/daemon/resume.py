@@ -7,6 +7,8 @@ never half of one.  It holds:
 
 * the phase, the failed motor and the motors that are off;
 * the landing site of the plan (``site_ned_m``), once planned;
+* the hover thrust the loop was designed for (``hover_thrust_scale``, failsafe/core/learning.py): the restarted
+  daemon designs for it again (one outside ``learning.scale_range`` is refused and logged);
 * the vehicle's address (``peer``) and a ready-encoded SET_ACTUATOR_CONTROL_TARGET with
   the *bridge* command for the failed motor: both running rotors equal at
   ``resume.bridge_thrust_fraction`` of the weight (1.0 shipped: it holds altitude over the
