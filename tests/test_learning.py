@@ -60,11 +60,9 @@ def test_the_learner_tells_once_judged_and_again_only_when_it_moves_beyond_its_u
     _hover(lr.estimator, 1.12, ls.min_judged_s * 0.2, seed=1)
     first = lr.learned()
     assert first is not None and first.scale == pytest.approx(1.12, rel=0.02)
-    lr.designed_for = first.scale
     _hover(lr.estimator, 1.12, 2.0, seed=2)
-    assert lr.learned() is None  # within its uncertainty of the design
-    lr.designed_for = 1.0  # a design that is now far off the estimate
-    assert lr.learned() is not None
+    assert lr.learned(first.scale) is None  # within its uncertainty of the design
+    assert lr.learned(1.0) is not None  # a design that is now far off the estimate
     far = Learner(ls, HoverThrustEstimator(ls, AIRFRAME))
     _hover(far.estimator, 1.6, 30.0)
     assert far.learned().scale == ls.scale_range[1]  # the loop is designed for at most the range's end

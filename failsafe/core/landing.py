@@ -56,20 +56,21 @@ def falling_behind(s: PlanningSettings, since_s: float, pos_ned_m, vel_ned_m_s, 
     return math.hypot(*dp) > s.replan_error_m and sum(a * b for a, b in zip(dp, dv)) > 0.0
 
 
-def replan(s: PlanningSettings, since_s: float, pos_ned_m, vel_ned_m_s, setpoint, landing_gear_height_m: float):
-    """``(plan, due)``: a new plan from the vehicle's state when it is falling behind its plan
-    (:func:`falling_behind`): it cannot follow that plan (a plant heavier than its file, the thrust saturated),
-    and tracking a plan it has fallen behind only drives it further.  The plan is None when not due (``due``
-    False), or when the new plan could not brake within its bound (sinking too fast for the height left): then
-    the old plan's error keeps the thrust at its most, which is all there is, and the caller tries again an
-    interval later."""
-    if not falling_behind(s, since_s, pos_ned_m, vel_ned_m_s, setpoint):
-        return None, False
+def replan(s: PlanningSettings, t_s: float, origin_s: float, tried_s: float, pos_ned_m, vel_ned_m_s, setpoint,
+           landing_gear_height_m: float) -> tuple[LandingPlan | None, float]:  # fmt: skip
+    """``(plan, tried_s)`` at time ``t_s`` of a plan that began at ``origin_s``: a new plan from the vehicle's state
+    when it is falling behind (:func:`falling_behind`, counted from the plan or the last try ``tried_s``): it cannot
+    follow its plan (a plant heavier than its file, the thrust saturated), and tracking a plan it has fallen behind
+    only drives it further.  None when not due, or when the new plan could not brake within its bound (sinking too
+    fast for the height left): then the old plan's error keeps the thrust at its most, which is all there is, and
+    ``tried_s`` is ``t_s``: it is tried again an interval later."""
+    if not falling_behind(s, t_s - max(origin_s, tried_s), pos_ned_m, vel_ned_m_s, setpoint):
+        return None, tried_s
     try:
         new = plan_landing(s, pos_ned_m, vel_ned_m_s, landing_gear_height_m)
     except PlanError:
         new = plan_landing(replace(s, path="line", site="below", duration_s=0.0), pos_ned_m, vel_ned_m_s, landing_gear_height_m)
-    return (new if new.brake_within_bound else None), True
+    return (new, tried_s) if new.brake_within_bound else (None, t_s)
 
 
 def rest_to_rest_duration(length_m: float, descent_m: float, s: PlanningSettings) -> float:

@@ -26,6 +26,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from failsafe.core.model_detector import ModelDetectorState
 from failsafe.core.settings import LearningSettings
 from failsafe.model.airframe import Airframe
 
@@ -44,6 +45,7 @@ class HoverThrustEstimator:
     def __init__(self, settings: LearningSettings, airframe: Airframe):
         self.s = settings
         self.mass_kg = airframe.mass_kg
+        self._r = (airframe.mass_kg * settings.specific_force_sd_m_s2) ** 2  # the measurement's variance, N^2
         self.reset()
 
     def reset(self) -> None:
@@ -63,9 +65,8 @@ class HoverThrustEstimator:
             return False
         var = self.var + self.s.hover_thrust_process_sd_per_sqrt_s**2 * dt_s
         h = self.mass_kg * fz
-        r = (self.mass_kg * self.s.specific_force_sd_m_s2) ** 2
         innovation = thrust_file_n - h * self.scale
-        s = h * h * var + r
+        s = h * h * var + self._r
         if innovation * innovation > self.s.gate_sd**2 * s:
             return False  # a jolt (a landing gear's touch, a gust's shock): not a thrust measurement
         k = var * h / s
@@ -74,6 +75,10 @@ class HoverThrustEstimator:
         self.judged_s += dt_s
         self.samples += 1
         return True
+
+    def update_from(self, state: ModelDetectorState, time_s: float) -> bool:
+        """The model detector's judgement of the IMU sample at ``time_s`` (:meth:`update` when it judged that one)."""
+        return state.time_s == time_s and state.judged and self.update(state.dt_s, state.thrust_n, state.specific_force_z_m_s2)
 
     def estimate(self) -> HoverThrustEstimate:
         return HoverThrustEstimate(self.scale, math.sqrt(self.var), self.judged_s, self.samples)
@@ -90,23 +95,22 @@ def adapted_airframe(airframe: Airframe, hover_thrust_scale: float) -> Airframe:
 class Learner:
     """When the estimate is worth telling and designing for (the policy's part, pure).
 
-    ``learned()`` gives the estimate once it has ``min_judged_s`` behind it and whenever it has moved more than
-    ``redesign_sd`` of its standard deviation (and ``redesign_min_change``) from the one the loop was last
-    designed for; ``designed_for`` is what the controllers are designed on now."""
+    ``learned(designed_for)`` gives the estimate once it has ``min_judged_s`` behind it and whenever it has moved
+    more than ``redesign_sd`` of its standard deviation (and ``redesign_min_change``) from ``designed_for``, the
+    scale the loop is designed on now."""
 
     settings: LearningSettings
     estimator: HoverThrustEstimator
-    designed_for: float = 1.0
     told: bool = False  # the first estimate is given once it is judged long enough
 
-    def learned(self) -> HoverThrustEstimate | None:
+    def learned(self, designed_for: float = 1.0) -> HoverThrustEstimate | None:
         e = self.estimator.estimate()
         s = self.settings
         if e.judged_s < s.min_judged_s:
             return None
         lo, hi = s.scale_range
         scale = min(max(e.scale, lo), hi)
-        moved = abs(scale - self.designed_for)
+        moved = abs(scale - designed_for)
         if self.told and (moved <= s.redesign_sd * e.sd or moved < s.redesign_min_change):
             return None
         self.told = True

@@ -504,11 +504,13 @@ class FailsafeMachine:
         else:
             handshake = []
         if self.phase in (Phase.ENGAGING, Phase.LANDING):
+            sp = None
             if self.landing is None and self.engage_time_s is not None and sample.time_s > self.engage_time_s:
                 acts += self._make_plan(sample)
             elif self.landing is not None:
-                acts += self._maybe_replan(sample)
-            controls = self._step(sample)
+                replanned, sp = self._maybe_replan(sample)
+                acts += replanned
+            controls = self._step(sample, sp)
             acts += self._check_touchdown(sample)
             if self.phase is not Phase.TOUCHDOWN:
                 self.last_controls = controls
@@ -617,26 +619,24 @@ class FailsafeMachine:
         return acts + [ev.Planned(r3(lp.site_ned_m), round(lp.plan.duration_s, 2), round(lp.descent_start_s, 2), len(lp.plan.segments),
                                   r3(st.pos_ned_m), r3(st.vel_ned_m_s))]  # fmt: skip
 
-    def _maybe_replan(self, sample: Sample) -> list:
+    def _maybe_replan(self, sample: Sample) -> tuple[list, Setpoint]:
         """A vehicle that has fallen ``planning.replan_error_m`` behind is planned again from its state
-        (failsafe.core.landing.replan), before the touchdown descent: that one starts low and slow."""
+        (failsafe.core.landing.replan), before the touchdown descent: that one starts low and slow.  The events,
+        and the setpoint of the plan in force at the sample (the step flies it: computed once)."""
+        sp = self._setpoint(sample)
         lp = self.landing
-        plan_t = sample.time_s - self.plan_origin_s
-        if plan_t >= lp.descent_start_s:
-            return []
+        if sample.time_s - self.plan_origin_s >= lp.descent_start_s:
+            return [], sp
         st = sample.state
-        sp = lp.plan.update(plan_t)
-        since = sample.time_s - max(self.plan_origin_s, self.replan_tried_s)
-        new, due = replan(self.s.planning, since, st.pos_ned_m, st.vel_ned_m_s, sp, self.airframe.landing_gear_height_m)
+        new, self.replan_tried_s = replan(self.s.planning, sample.time_s, self.plan_origin_s, self.replan_tried_s,
+                                          st.pos_ned_m, st.vel_ned_m_s, sp, self.airframe.landing_gear_height_m)  # fmt: skip
         if new is None:
-            if due:
-                self.replan_tried_s = sample.time_s  # behind, but no better plan: try again an interval later
-            return []
+            return [], sp
         self.landing, self.plan_origin_s = new, sample.time_s
         self.plans += 1
         r3 = lambda v: [round(c, 3) for c in v]  # noqa: E731
         return [ev.Replanned(round(math.dist(st.pos_ned_m, sp.pos_ned_m), 2), self.plans, r3(new.site_ned_m),
-                             round(new.plan.duration_s, 2), r3(st.pos_ned_m), r3(st.vel_ned_m_s))]  # fmt: skip
+                             round(new.plan.duration_s, 2), r3(st.pos_ned_m), r3(st.vel_ned_m_s))], self._setpoint(sample)  # fmt: skip
 
     def _setpoint(self, sample: Sample) -> Setpoint:
         if self.landing is None:
@@ -662,8 +662,9 @@ class FailsafeMachine:
         # times (the in-repo SITL stamps its samples on its ticks); the nearest tick, as measured
         return sample.time_s + grid * round((self.loop_delay_s + late) / grid), raw
 
-    def _step(self, sample: Sample) -> tuple:
-        sp = self._setpoint(sample)
+    def _step(self, sample: Sample, sp: Setpoint | None = None) -> tuple:
+        """``sp``: the setpoint at the sample, when the caller has it already."""
+        sp = self._setpoint(sample) if sp is None else sp
         if self.predictor is None:
             out = self.controller.update(sample.time_s, sample.state, sp)
             t_eff = self._effect_times(sample)[0]

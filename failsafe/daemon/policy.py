@@ -384,8 +384,6 @@ class DaemonCore:
         """The controllers a :class:`Redesign` designed: used unless a landing began meanwhile."""
         self._begin()
         if self.machine.use_controllers(controllers, loop_delay_s, hover_thrust_scale):
-            if hover_thrust_scale is not None and self.learner is not None:
-                self.learner.designed_for = hover_thrust_scale
             self._log("loop_redesigned", loop_delay_ms=round(loop_delay_s * 1e3, 1),
                       hover_thrust_scale=round(self.machine.hover_thrust_scale, 4))  # fmt: skip
         self._redesign_pending = None
@@ -560,15 +558,10 @@ class DaemonCore:
         for det in self.detector.on_imu(time_s, gyro, specific_force, judge=judge):
             self._on_detection(det, now_s)
         last = self.machine.last_sample
-        slow = last is not None and math.hypot(*last.state.vel_ned_m_s[:2]) <= self.s.learning.max_horizontal_speed_m_s
-        if self.learner is not None and judge and slow and self.machine.phase is Phase.MONITORING:
-            st = self.detector.model.state
-            if (
-                st.time_s == time_s
-                and st.judged
-                and self.learner.estimator.update(st.dt_s, st.thrust_n, st.specific_force_z_m_s2)
-            ):
-                self._maybe_learned(now_s)
+        if (self.learner is not None and judge and last is not None
+                and math.hypot(*last.state.vel_ned_m_s[:2]) <= self.s.learning.max_horizontal_speed_m_s
+                and self.learner.estimator.update_from(self.detector.model.state, time_s)):  # fmt: skip
+            self._maybe_learned(now_s)
         for d in self.detector.take_degraded():  # a warning: the autopilot still flies it as a quad
             self._act([ev.MotorDegraded(d.motor, d.lost_thrust_fraction, d.explained, d.time_s)], now_s)
 
@@ -593,11 +586,13 @@ class DaemonCore:
         """The hover thrust estimate, when it is worth telling: logged, designed for when it moved from what the
         loop is designed on (off the event loop: a :class:`Redesign`), and told to the GCS once per flight when
         it is learning.warn_fraction off the file."""
-        e = self.learner.learned()
+        if self._redesign_pending is not None:  # told when the design under way is in use
+            return
+        e = self.learner.learned(self.machine.hover_thrust_scale)
         if e is None:
             return
         ls = self.s.learning
-        redesign = abs(e.scale - self.machine.hover_thrust_scale) >= ls.redesign_min_change and self._redesign_pending is None
+        redesign = abs(e.scale - self.machine.hover_thrust_scale) >= ls.redesign_min_change
         tell = not self.learn_warned and abs(e.scale - 1.0) > ls.warn_fraction
         self.learn_warned = self.learn_warned or tell
         est = self.link_delay.estimate()
@@ -867,8 +862,6 @@ class DaemonCore:
             return "resume_learned_refused", {"hover_thrust_scale": repr(scale), "allowed": f"{lo:g}..{hi:g}"}
         m = self.machine
         m.use_controllers(m.design_controllers(m.loop_delay_s, float(scale)), m.loop_delay_s, float(scale))
-        if self.learner is not None:
-            self.learner.designed_for = float(scale)
         return "loop_redesigned", {"loop_delay_ms": round(m.loop_delay_s * 1e3, 1), "hover_thrust_scale": round(float(scale), 4),
                                    "why": "resumed"}  # fmt: skip
 

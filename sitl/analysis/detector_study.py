@@ -215,10 +215,8 @@ def learned_hover_thrust(
     p0, v = np.array((0.0, 0.0, -20.0)), np.array(vel_ned_m_s, float)
     for k in range(int(round(seconds / h.dt))):
         h.step(tuple(p0 + v * k * h.dt), tuple(v))
-        st = h.detector.state
-        slow = math.hypot(*h.plant.x[X_VEL : X_VEL + 2]) <= learning.max_horizontal_speed_m_s
-        if slow and st.judged and abs(st.time_s - (k + 1) * h.dt) < 1e-9:
-            lr.estimator.update(st.dt_s, st.thrust_n, st.specific_force_z_m_s2)
+        if math.hypot(*h.plant.x[X_VEL : X_VEL + 2]) <= learning.max_horizontal_speed_m_s:
+            lr.estimator.update_from(h.detector.state, h.t_us * 1e-6)  # the sample step() just judged
     return lr.learned(), lr.estimator.estimate()
 
 

@@ -155,7 +155,7 @@ def draw_case(seed: int, index: int, model_error: str = "shipped") -> dict:
 
 def _plant_lag(c: dict) -> tuple[float, float]:
     tau = c["motor_time_constant_s"]
-    return tau * c.get("lag_up_scale", 1.0), tau * c.get("lag_down_scale", 1.0)
+    return tau * c["lag_up_scale"], tau * c["lag_down_scale"]
 
 
 # ---- detection latency ---------------------------------------------------------------
@@ -176,26 +176,36 @@ def _esc_latency_s(c: dict, detection) -> float:
     return first + (detection.rpm_persistence - 1) * period + c["esc_latency_s"]
 
 
-def detection_latency(c: dict) -> tuple[float, str]:
-    """(latency s, source) of the fused detection for the case."""
-    from sitl.analysis.detector_study import Flight, failure_case
+def _healthy_flight(c: dict):
+    """The case's healthy flight on sitl/analysis/detector_study.py's harness: (the daemon's airframe with the drawn
+    lag, the autopilot's gains, the Flight: the plant's mismatch, wind, gusts, IMU rate and link loss)."""
+    from sitl.analysis.detector_study import Flight
 
-    settings, sitl_cfg, frames = _configs()
+    _, sitl_cfg, frames = _configs()
     gains = dataclasses.replace(sitl_cfg.autopilot, max_vel_xy_m_s=12.0)  # forward flight up to 10 m/s
-    af = frames[c["frame"]]
     tau = c["motor_time_constant_s"]
-    af = dataclasses.replace(af, motor_time_constant_up_s=tau, motor_time_constant_down_s=tau)
+    af = dataclasses.replace(frames[c["frame"]], motor_time_constant_up_s=tau, motor_time_constant_down_s=tau)
+    up, down = _plant_lag(c)
     fl = Flight(
         imu_hz=c["imu_hz"],
         wind_ned_m_s=tuple(c["wind_ned_m_s"]),
         gust_sd_m_s=c["gust_sd_m_s"],
         mass_scale=c["mass_scale"],
         inertia_scale=float(np.mean(c["inertia_scale"])),
-        thrust_coeff_scale=c.get("thrust_coeff_scale", 1.0),
-        motor_time_constant_up_s=_plant_lag(c)[0],
-        motor_time_constant_down_s=_plant_lag(c)[1],
+        thrust_coeff_scale=c["thrust_coeff_scale"],
+        motor_time_constant_up_s=up,
+        motor_time_constant_down_s=down,
         loss_fraction=c["link_loss"],
     )
+    return af, gains, fl
+
+
+def detection_latency(c: dict) -> tuple[float, str]:
+    """(latency s, source) of the fused detection for the case."""
+    from sitl.analysis.detector_study import failure_case
+
+    settings = _configs()[0]
+    af, gains, fl = _healthy_flight(c)
     r = failure_case(
         af,
         gains,
@@ -270,9 +280,9 @@ def scenario_dict(c: dict, seed: int, reaction_delay_s: float, base: Path = SCEN
 
 def _mismatch(c: dict) -> dict:
     m = {"mass_scale": c["mass_scale"], "inertia_scale": c["inertia_scale"]}
-    if c.get("thrust_coeff_scale", 1.0) != 1.0:
+    if c["thrust_coeff_scale"] != 1.0:
         m["thrust_coeff_scale"] = c["thrust_coeff_scale"]
-    if (c.get("lag_up_scale", 1.0), c.get("lag_down_scale", 1.0)) != (1.0, 1.0):
+    if (c["lag_up_scale"], c["lag_down_scale"]) != (1.0, 1.0):
         m["motor_time_constant_up_s"], m["motor_time_constant_down_s"] = _plant_lag(c)
     return m
 
@@ -281,22 +291,13 @@ def learned_scale(c: dict) -> tuple[float, float]:
     """(designed-for scale, its sd): what the daemon's estimator learns in the case's plant before the failure
     (sitl.analysis.detector_study.learned_hover_thrust: 6 s of the flight's hover after its take-off, in the case's
     wind, with its IMU and link loss; faster flight is not learned from), held to learning.scale_range as the daemon
-    holds it."""
-    from sitl.analysis.detector_study import Flight, learned_hover_thrust
+    holds it (1: not judged long enough)."""
+    from sitl.analysis.detector_study import learned_hover_thrust
 
-    settings, sitl_cfg, frames = _configs()
-    gains = dataclasses.replace(sitl_cfg.autopilot, max_vel_xy_m_s=12.0)
-    af = frames[c["frame"]]
-    tau = c["motor_time_constant_s"]
-    af = dataclasses.replace(af, motor_time_constant_up_s=tau, motor_time_constant_down_s=tau)
-    up, down = _plant_lag(c)
-    fl = Flight(imu_hz=c["imu_hz"], wind_ned_m_s=tuple(c["wind_ned_m_s"]), gust_sd_m_s=c["gust_sd_m_s"],
-                mass_scale=c["mass_scale"], inertia_scale=float(np.mean(c["inertia_scale"])),
-                thrust_coeff_scale=c.get("thrust_coeff_scale", 1.0), motor_time_constant_up_s=up,
-                motor_time_constant_down_s=down, loss_fraction=c["link_loss"])  # fmt: skip
+    settings = _configs()[0]
+    af, gains, fl = _healthy_flight(c)
     told, est = learned_hover_thrust(af, gains, settings.detection.model, settings.learning, fl, c["detector_seed"] + 1)
-    lo, hi = settings.learning.scale_range
-    return (min(max(est.scale, lo), hi) if told is not None else 1.0), est.sd
+    return (told.scale if told is not None else 1.0), est.sd
 
 
 def build_scenario(data: dict, base: Path = SCENARIO_DIR):

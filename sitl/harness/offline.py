@@ -220,14 +220,11 @@ def run_offline(sc: Scenario, controller_hook=None, stop_at_s: float | None = No
             measurements.append(measurements[-1] if lost and measurements else fresh)  # downlink loss: held
             meas = measurements[0]  # the oldest kept: meas_delay_steps periods old once full
             via_link = k >= delay_steps
-            plan_t = t - plan_origin_s
             lp = None
-            if via_link and planning is not None and plan_t < descent_start_s:
+            if via_link and planning is not None and t - plan_origin_s < descent_start_s:
                 # as the daemon does (failsafe/core/machine.py): planned again from the measured state
-                since = t - max(plan_origin_s, replan_tried_s)
-                lp, due = replan(planning, since, meas.pos_ned_m, meas.vel_ned_m_s, setpoint, model.landing_gear_height_m)
-                if lp is None and due:
-                    replan_tried_s = t
+                lp, replan_tried_s = replan(planning, t, plan_origin_s, replan_tried_s, meas.pos_ned_m, meas.vel_ned_m_s,
+                                            setpoint, model.landing_gear_height_m)  # fmt: skip
             if lp is not None:
                 full, plan_origin_s, descent_start_s = lp.plan, t, lp.descent_start_s
                 plan, site = Plan(full.segments[:-1]), lp.site_ned_m

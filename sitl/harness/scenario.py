@@ -253,11 +253,9 @@ class Scenario:
         settings = load_settings(DAEMON_CONFIG).planning
         return dataclasses.replace(settings, ground_down_m=self.touchdown.ground_down_m)
 
-    def daemon_plan(self, airframe: Airframe, pos_ned_m=None, vel_ned_m_s=None):
-        """The daemon's landing plan from the start state (plan_source = "daemon"), or from another state."""
-        pos = self.start.pos_ned_m if pos_ned_m is None else pos_ned_m
-        vel = self.start.vel_ned_m_s if vel_ned_m_s is None else vel_ned_m_s
-        return plan_landing(self.daemon_planning(), pos, vel, airframe.landing_gear_height_m)
+    def daemon_plan(self, airframe: Airframe):
+        """The daemon's landing plan from the start state (plan_source = "daemon")."""
+        return plan_landing(self.daemon_planning(), self.start.pos_ned_m, self.start.vel_ned_m_s, airframe.landing_gear_height_m)
 
     def build_plan(self) -> Plan:
         segments = []
