@@ -136,6 +136,70 @@ def test_ardupilot_streams_outputs_and_control_request():
     assert disarm.command == d.MAV_CMD_COMPONENT_ARM_DISARM and (disarm.param1, disarm.param2) == (0, 21196)
 
 
+def _param_value(name: str, value: float):
+    return wire(d.MAVLink_param_value_message(name.encode("ascii"), value, d.MAV_PARAM_TYPE_REAL32, 20, 7))
+
+
+def test_ardupilot_reflex_parameters_come_from_the_airframe_and_are_set_until_echoed():
+    """detection.reflex on: the daemon sets the script's BRF_RFX_* from its airframe (paper_x: kT w_max^2 l / I =
+    1.8e-5 x 630^2 x 0.21 / 3.4e-3 = 441.26 rad/s^2, 30/50 ms) and the settings, BRF_RFX_EN last; what the vehicle has
+    not echoed is set again; once every value is echoed, one ``reflex_configured``.  Off, it only sets BRF_RFX_EN 0."""
+    from dataclasses import replace
+
+    from failsafe.model.airframe import load_airframe
+
+    af = load_airframe(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+    on = replace(
+        AP_SETTINGS, detection=replace(AP_SETTINGS.detection, reflex=replace(AP_SETTINGS.detection.reflex, enabled=True))
+    )
+    ap, c = make_adapter("ardupilot", on, af), codec()
+    sets = [m for m in parse(ap.stream_requests(c)) if m.get_type() == "PARAM_SET"]
+    values = {m.param_id: m.param_value for m in sets}
+    assert [m.param_id for m in sets][-1] == "BRF_RFX_EN" and values["BRF_RFX_EN"] == 1.0
+    assert values["BRF_RFX_ACC"] == pytest.approx(1.8e-5 * 630.0**2 * 0.21 / 3.4e-3, rel=1e-5)
+    assert (values["BRF_RFX_TUP"], values["BRF_RFX_TDN"]) == pytest.approx((30.0, 50.0))
+    assert values["BRF_RFX_THR"] == pytest.approx(on.detection.reflex.cusum_threshold_s * 1e3)
+    assert values["BRF_RFX_DRIFT"] == pytest.approx(on.detection.reflex.cusum_drift)
+    assert values["BRF_RFX_HOLD"] == pytest.approx(on.detection.reflex.hold_s * 1e3)
+    assert all((m.target_system, m.target_component, m.param_type) == (1, 1, d.MAV_PARAM_TYPE_REAL32) for m in sets)
+    events = []
+    for name, value in values.items():
+        if name == "BRF_RFX_TUP":
+            continue  # its echo was lost
+        (obj,) = ap.decode(_param_value(name, value))  # float32 on the wire
+        events += ap.on_param(obj.name, obj.value)
+    assert events == []
+    (again,) = parse(ap.pending_requests(c))
+    assert (again.get_type(), again.param_id, again.param_value) == ("PARAM_SET", "BRF_RFX_TUP", pytest.approx(30.0))
+    (obj,) = ap.decode(_param_value("BRF_RFX_TUP", 42.0))  # not the value set: still pending
+    assert ap.on_param(obj.name, obj.value) == [] and len(ap.pending_requests(c)) == 1
+    (obj,) = ap.decode(_param_value("BRF_RFX_TUP", 30.0))
+    (done,) = ap.on_param(obj.name, obj.value)
+    assert done.name == "reflex_configured" and done.params["BRF_RFX_ACC"] == pytest.approx(441.26, abs=0.01)
+    assert ap.pending_requests(c) == [] and ap.on_param(obj.name, obj.value) == []  # said once
+    off = make_adapter("ardupilot", AP_SETTINGS, af)
+    assert AP_SETTINGS.detection.reflex.enabled is False
+    assert [(m.param_id, m.param_value) for m in parse(off.stream_requests(c)) if m.get_type() == "PARAM_SET"] == [
+        ("BRF_RFX_EN", 0.0)
+    ]
+    assert ArduPilotAdapter(on).reflex == {"BRF_RFX_EN": 0.0}  # no airframe to derive the model from
+
+
+def test_the_reflex_settings_are_checked_by_name(tmp_path):
+    data = tomllib.loads((FAILSAFE_DATA / "failsafe_ardupilot.toml").read_text())
+    data["airframe"] = str(FAILSAFE_DATA / "airframes" / "paper_x.toml")
+    data["control"]["gains"] = str(FAILSAFE_DATA / "controllers" / "reduced_attitude.toml")
+    data["detection"]["reflex"] = {"enabled": True, "hold_s": 5.0}
+    path = tmp_path / "bad.toml"
+    path.write_text(tomli_w.dumps(data))
+    with pytest.raises(ConfigError, match=r"detection\.reflex\.hold_s.*5\.0"):
+        load_settings(path)
+    data["detection"]["reflex"] = {"enabled": True, "latency": 1}
+    path.write_text(tomli_w.dumps(data))
+    with pytest.raises(ConfigError, match=r"latency"):
+        load_settings(path)
+
+
 def test_px4_adapter_is_todays_path():
     px4, c = Px4MavlinkAdapter(SETTINGS), codec()
     (mode,) = parse(px4.request_control(c))

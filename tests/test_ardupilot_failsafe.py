@@ -18,7 +18,7 @@ import time
 import pytest
 
 from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotSitl, find_arducopter
-from sitl.harness.ardupilot_flights import FAILSAFE_PARAMS, fly_degraded, fly_failure
+from sitl.harness.ardupilot_flights import FAILSAFE_PARAMS, daemon_config, fly_degraded, fly_failure
 from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
 
 BINARY = find_arducopter()
@@ -72,6 +72,33 @@ def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle):
     sitl, gcs = vehicle
     r = fly_failure(sitl, gcs, 1)
     FIGURES.append(r)
+    _acceptance(r, 1, sitl)
+
+
+def test_the_scripts_reflex_stops_the_pair_before_the_daemon_and_the_daemon_lands(vehicle):
+    """Issue 19's reflex: the daemon turns the script's detector on (BRF_RFX_*, from its airframe) and motor 1 fails.
+    The script names it from the IMU at ArduCopter's loop rate and stops motors 1 and 2 itself; the daemon acts on its
+    "BRF: reflex" text and lands.  The whole chain (the failure -> the first changed motor output, physics time) is
+    held against the same motor's plain flight in this module run (the daemon's detection over the link).
+
+    The fast setting (1 ms threshold, 0.3 drift) is flown here to measure the chain; it fired falsely in a hard
+    reversal (docs/results.md), so the shipped config keeps the reflex off."""
+    sitl, gcs = vehicle
+    plain = next((r for r in FIGURES if r.get("motor") == 1 and "case" not in r and "failure_to_output_ms" in r), None)
+    if plain is None:  # this test alone: the plain flight first, the baseline of the same run
+        plain = fly_failure(sitl, gcs, 1, name="plain1")
+        FIGURES.append(plain)
+    config = daemon_config(sitl.work_dir, "reflex", {"detection.reflex": {"enabled": True, "cusum_threshold_s": 0.001,
+                                                                          "cusum_drift": 0.3}})  # fmt: skip
+    r = fly_failure(sitl, gcs, 1, config=config, name="reflex1")
+    r["chain_ratio_to_plain"] = r["failure_to_output_ms"] / plain["failure_to_output_ms"]
+    FIGURES.append({"case": "reflex", **r})
+    assert r["reflex_configured"] is not None and r["reflex_configured"]["BRF_RFX_EN"] == 1.0, r
+    assert r["reflex_configured"]["BRF_RFX_ACC"] == pytest.approx(441.26, abs=0.01), r
+    assert r["reflex_texts"] and r["reflex_texts"][0].startswith("BRF: reflex: motor 1 lost, 1 and 2 off"), r
+    assert any("after the reflex" in t for t in r["script_texts"] + [t for _, t in gcs.texts]), r["script_texts"]
+    # measured 19.2 ms twice against 24.2-26.7 ms plain (20 Hz INS_GYRO_FILTER); the frames are 0.83 ms
+    assert r["failure_to_output_ms"] < plain["failure_to_output_ms"], (r["failure_to_output_ms"], plain["failure_to_output_ms"])
     _acceptance(r, 1, sitl)
 
 

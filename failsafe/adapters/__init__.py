@@ -47,5 +47,5 @@ def name_for_heartbeat(autopilot: int) -> str:
     return "ardupilot" if ArduPilotAdapter.recognises(autopilot) else "px4"
 
 
-def make_adapter(name: str, settings) -> Adapter:
-    return adapter_class(name)(settings)
+def make_adapter(name: str, settings, airframe=None) -> Adapter:
+    return adapter_class(name)(settings, airframe)

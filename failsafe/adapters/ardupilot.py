@@ -25,6 +25,12 @@
   ``set_output_pwm_chan_timeout``.  Releasing: the stream stops; BRF_TIMEOUT_MS (100 ms) later the
   outputs are ArduPilot's again.  The disarm at touchdown is MAV_CMD_COMPONENT_ARM_DISARM with
   the force magic 21196, which ArduCopter accepts in flight; the script then sets MOT_PWM_MIN.
+* The reflex (``detection.reflex``): the daemon sets the script's BRF_RFX_* parameters (PARAM_SET; asked again
+  each second until the vehicle echoes every value) from its airframe: BRF_RFX_ACC = kT w_max^2 l / I (the roll or
+  pitch acceleration of one motor at full speed about the axis across its arm; I the mean of Ix and Iy, the
+  script's quad-X model is symmetric), the motor lag up and down, and the reflex's threshold, drift and hold.  The
+  script's "BRF: reflex: motor N lost" is a STATUSTEXT naming the motor, which the detector acts on; the first
+  command then takes over from the script's hold ("BRF: engaged").  ``enabled = false`` sets BRF_RFX_EN 0.
 """
 
 from __future__ import annotations
@@ -32,11 +38,13 @@ from __future__ import annotations
 import math
 
 from failsafe.adapters.base import Adapter
-from failsafe.core.messages import ActuatorOutputs, EscStatus, Imu, Status, Text
+from failsafe.core.events import Event, ReflexConfigured
+from failsafe.core.messages import ActuatorOutputs, EscStatus, Imu, ParamValue, Status, Text
 from failsafe.mavlink import dialect as d
 from failsafe.mavlink.codec import decode_common
 
 SCRIPT_PARAM = "BRF_ENABLE"
+REFLEX_PREFIX = "BRF_RFX_"
 G_M_S2 = 9.80665  # ArduPilot's GRAVITY_MSS: RAW_IMU accel is in mG of it
 ENGAGED_TEXT = "BRF: engaged"
 RELEASED_TEXT = "released"
@@ -45,8 +53,11 @@ RELEASED_TEXT = "released"
 class ArduPilotAdapter(Adapter):
     name = "ardupilot"
 
-    def __init__(self, settings):
-        super().__init__(settings)
+    def __init__(self, settings, airframe=None):
+        super().__init__(settings, airframe)
+        self.reflex = reflex_params(settings.detection.reflex, airframe)
+        self.reflex_heard: dict[str, float] = {}  # the vehicle's echo of each BRF_RFX_* value
+        self.reflex_told = False
         self.engaged = False  # the script says it applies our commands
         self.armed = False
         self.custom_mode = 0
@@ -86,9 +97,12 @@ class ArduPilotAdapter(Adapter):
             return [Imu(t, gyro, acc)]  # type: ignore[arg-type]
         if mid == d.MAVLINK_MSG_ID_PARAM_VALUE:
             name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode("ascii", "replace")
-            if name.rstrip("\0") == SCRIPT_PARAM and not self.script_seen:
+            name = name.rstrip("\0")
+            if name == SCRIPT_PARAM and not self.script_seen:
                 self.script_seen = True
                 return [Text(d.MAV_SEVERITY_INFO, f"failsafe: ArduPilot script present ({SCRIPT_PARAM} = {msg.param_value:g})")]
+            if name.startswith(REFLEX_PREFIX):
+                return [ParamValue(name, float(msg.param_value))]
             return []
         obj = decode_common(msg)
         if obj is None:
@@ -114,7 +128,30 @@ class ArduPilotAdapter(Adapter):
         frames.append(codec.command(d.MAV_CMD_REQUEST_MESSAGE, float(d.MAVLINK_MSG_ID_HEARTBEAT)))
         frames.append(codec.request_message(d.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
         frames.append(codec.param_request(SCRIPT_PARAM))  # is the script loaded?
+        frames += [codec.param_set(name, value) for name, value in self.reflex.items()]
         return frames
+
+    def on_param(self, name: str, value: float) -> list[Event]:
+        """The echo of a reflex parameter: once every one holds the value set, the event says so (once)."""
+        if name not in self.reflex or not math.isfinite(value):
+            return []
+        self.reflex_heard[name] = value
+        if self.reflex_told or self.pending_reflex():
+            return []
+        self.reflex_told = True
+        return [ReflexConfigured(dict(sorted(self.reflex_heard.items())))]
+
+    def pending_reflex(self) -> list[str]:
+        """The reflex parameters the vehicle has not yet echoed with the value set (float32 on the wire)."""
+        return [
+            n
+            for n, v in self.reflex.items()
+            if not math.isclose(self.reflex_heard.get(n, math.nan), v, rel_tol=1e-6, abs_tol=1e-6)
+        ]
+
+    def pending_requests(self, codec) -> list[bytes]:
+        """A reflex parameter whose PARAM_SET or echo was lost (UDP), set again."""
+        return [codec.param_set(n, self.reflex[n]) for n in self.pending_reflex()]
 
     def output(self, codec, time_usec: int, controls) -> list[bytes]:
         return [codec.override(time_usec, controls)]
@@ -126,3 +163,23 @@ class ArduPilotAdapter(Adapter):
         if autopilot != d.MAV_AUTOPILOT_ARDUPILOTMEGA:
             return f"autopilot {autopilot} is not ArduPilot (link.autopilot = 'ardupilot' forces this adapter)"
         return None
+
+
+def reflex_params(reflex, airframe) -> dict[str, float]:
+    """The script's BRF_RFX_* values for ``reflex`` (ReflexSettings) and the daemon's airframe; only BRF_RFX_EN 0 when
+    the reflex is off or there is no airframe to derive the model from."""
+    if not reflex.enabled or airframe is None:
+        return {"BRF_RFX_EN": 0.0}
+    motors = airframe.motors_by_number
+    arm_m = sum(math.hypot(m.pos_frd_m[0], m.pos_frd_m[1]) for m in motors) / len(motors)
+    ix, iy, _ = airframe.inertia_diag_kg_m2
+    thrust_max_n = airframe.thrust_coeff_n_s2 * airframe.motor_speed_max_rad_s**2
+    return {
+        "BRF_RFX_ACC": round(thrust_max_n * arm_m / (0.5 * (ix + iy)), 3),
+        "BRF_RFX_TUP": round(airframe.motor_time_constant_up_s * 1e3, 3),
+        "BRF_RFX_TDN": round(airframe.motor_time_constant_down_s * 1e3, 3),
+        "BRF_RFX_THR": round(reflex.cusum_threshold_s * 1e3, 3),
+        "BRF_RFX_DRIFT": reflex.cusum_drift,
+        "BRF_RFX_HOLD": round(reflex.hold_s * 1e3, 3),
+        "BRF_RFX_EN": 1.0,  # last: the model is in place before the script judges with it
+    }

@@ -24,8 +24,9 @@ class Adapter(ABC):
     name: str = "?"
     transport: str = "mavlink"  # "dds": the output stream leaves on DDS, which the daemon opens for this adapter
 
-    def __init__(self, settings):
+    def __init__(self, settings, airframe=None):
         self.s = settings  # FailsafeSettings
+        self.airframe = airframe  # the daemon's Airframe (None: an adapter built without one, in a test)
 
     @staticmethod
     @abstractmethod

@@ -68,8 +68,8 @@ class Px4DdsAdapter(Adapter):
     name = "px4-dds"
     transport = "dds"  # the output stream does not go on the MAVLink link
 
-    def __init__(self, settings):
-        super().__init__(settings)
+    def __init__(self, settings, airframe=None):
+        super().__init__(settings, airframe)
         cfg = getattr(settings, "px4_dds", None)
         if cfg is None:
             raise Px4DdsAdapterError(

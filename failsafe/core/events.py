@@ -427,6 +427,14 @@ class VehicleConfigChecked(Event):
 
 
 @dataclass(frozen=True)
+class ReflexConfigured(Event):
+    """The ArduPilot script holds every reflex parameter the daemon set (BRF_RFX_*, as the vehicle echoed them)."""
+
+    name: ClassVar[str] = "reflex_configured"
+    params: dict
+
+
+@dataclass(frozen=True)
 class VehicleConfigWarning(Event):
     """A vehicle setting that would defeat the landing."""
 

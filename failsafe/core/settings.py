@@ -77,6 +77,18 @@ class ModelDetectionSettings:
 
 
 @dataclass(frozen=True)
+class ReflexSettings:
+    """ArduPilot only: the Lua script's own detector (failsafe/data/ardupilot/birotor_failsafe.lua, BRF_RFX_*).  The
+    daemon sets the script's parameters from its airframe and these values; the script then judges ArduPilot's
+    outputs against the IMU at the autopilot's loop rate and stops the lost motor's pair itself, without the link."""
+
+    enabled: bool = spec(default=False)
+    cusum_threshold_s: float = spec(ge=0.0005, le=0.1, unit="s", default=0.0015)
+    cusum_drift: float = spec(ge=0.05, le=1.0, default=0.6)
+    hold_s: float = spec(ge=0.02, le=2.0, unit="s", default=0.2)
+
+
+@dataclass(frozen=True)
 class DetectionSettings:
     flag_persistence: int = spec(ge=1, le=100)
     rpm_persistence: int = spec(ge=1, le=1000)
@@ -91,6 +103,7 @@ class DetectionSettings:
     # and ESC-telemetry latencies cannot make a healthy transient look like a failure
     rpm_window_s: float = spec(ge=0.0, le=1.0, unit="s", default=0.05)
     model: ModelDetectionSettings = spec(default=ModelDetectionSettings())
+    reflex: ReflexSettings = spec(default=ReflexSettings())
 
     def _validate(self, source: str, prefix: str) -> None:
         if self.pwm_max_us <= self.pwm_min_us:

@@ -198,7 +198,7 @@ class DaemonCore:
         # the autopilot seam (failsafe/adapters/): forced by link.autopilot, or chosen from the first
         # HEARTBEAT; until then PX4's (today's path, and the in-repo SITL's)
         self.autopilot_forced = ln.autopilot != "auto"
-        self.adapter = make_adapter(ln.autopilot if self.autopilot_forced else "px4", settings)
+        self.adapter = make_adapter(ln.autopilot if self.autopilot_forced else "px4", settings, airframe)
         self.autopilot_known = self.autopilot_forced
         self.parser = new_parser()
         if ln.signing_key:
@@ -471,7 +471,7 @@ class DaemonCore:
 
     def _use_adapter(self, name: str) -> None:
         before = self.adapter.transport
-        self.adapter = make_adapter(name, self.s)
+        self.adapter = make_adapter(name, self.s, self.airframe)
         if self.adapter.transport != before:
             self._out.append(UseTransport(self.adapter.transport))
 

@@ -111,6 +111,10 @@ class Codec:
     def param_request(self, name: str) -> bytes:
         return self._pack(d.MAVLink_param_request_read_message(self.target[0], self.target[1], name.encode("ascii"), -1))
 
+    def param_set(self, name: str, value: float) -> bytes:
+        return self._pack(d.MAVLink_param_set_message(self.target[0], self.target[1], name.encode("ascii"), float(value),
+                                                      d.MAV_PARAM_TYPE_REAL32))  # fmt: skip
+
     def set_mode_px4(self, main_mode: int) -> bytes:
         return self.command(d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode)
 

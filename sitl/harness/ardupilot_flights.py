@@ -139,6 +139,27 @@ def fly_healthy(
 # ---- the failsafe daemon against the real ArduCopter ---------------------------------------
 
 
+def daemon_config(work_dir: Path, name: str, changes: dict[str, dict]) -> Path:
+    """DAEMON_CONFIG with ``changes`` (table -> {key: value}, e.g. ``{"detection.reflex": {"enabled": True}}``), written
+    as ``work_dir/name.toml``; the paths it reads point to the shipped files (``failsafe:...``)."""
+    import tomlkit
+
+    doc = tomlkit.parse(DAEMON_CONFIG.read_text())
+    doc["airframe"] = f"failsafe:{doc['airframe']}"
+    doc["control"]["gains"] = f"failsafe:{doc['control']['gains']}"
+    for table, values in changes.items():
+        node = doc
+        for part in table.split("."):
+            if part not in node:
+                node[part] = tomlkit.table()
+            node = node[part]
+        for key, value in values.items():
+            node[key] = value
+    out = Path(work_dir) / f"{name}.toml"
+    out.write_text(tomlkit.dumps(doc))
+    return out
+
+
 def start_daemon(sitl: ArduPilotSitl, *, config: Path = DAEMON_CONFIG, name: str = "ardupilot") -> Daemon:
     """``failsafe run --autopilot ardupilot`` on the companion port (SERIAL1), its logs in the work folder."""
     return Daemon(sitl.companion_port, ["--autopilot", "ardupilot"], config=config, work_dir=sitl.work_dir, name=name,
@@ -221,7 +242,8 @@ def fly_failure(
         rows = sitl.backend_request({"cmd": "servo_log", "since_mono_ns": t_fail_mono, "limit": 1500})["rows"]
         off = daemon.wait("engaging", 2.0)[1]["off_motors"]
         b_opposite = next(m for m in off if m != det["motor"])  # the daemon's other stopped motor (the failed one's partner)
-        engage = next((row for row in rows if row[0] >= t_det_mono and row[3][b_opposite - 1] < 1100), None)
+        # the first JSON frame with the partner stopped: the script's reflex may stop it before the daemon detects
+        engage = next((row for row in rows if row[3][b_opposite - 1] < 1100), None)
         if via == "param":
             fail_row = next((row for row in rows if row[3][motor - 1] <= 1000), None)
             out["failure_sim_s"] = None if fail_row is None else fail_row[2]
@@ -234,8 +256,15 @@ def fly_failure(
         out["detection_latency_wall_ms"] = (t_det_mono - t_fail_mono) * 1e-6
         out["engagement_latency_ms"] = None if engage is None else (engage[0] - t_det_mono) * 1e-6
         out["engagement_latency_sim_ms"] = None if engage is None or det_sim is None else (engage[2] - det_sim) * 1e3
+        # the whole chain, in the physics' time: the failure -> the first motor output that the failsafe changed
+        out["failure_to_output_ms"] = (
+            None if engage is None or out["failure_sim_s"] is None else (engage[2] - out["failure_sim_s"]) * 1e3
+        )
+        out["reflex_texts"] = [t for w, t in gcs.texts if t.startswith("BRF: reflex") and w >= t_fail_mono * 1e-9]
+        rc = daemon.first("reflex_configured")
+        out["reflex_configured"] = None if rc is None else rc[1].get("params")
         log(f"detected motor {det['motor']} ({det.get('source')}) after {out['detection_latency_ms']} ms sim; "
-            f"first PWM change {out['engagement_latency_ms']} ms after it")  # fmt: skip
+            f"first PWM change {out['engagement_latency_ms']} ms after it, {out['failure_to_output_ms']} ms sim after the failure")  # fmt: skip
         if kill_after_s is not None:
             time.sleep(max(0.0, kill_after_s - (time.monotonic_ns() - t_det_mono) * 1e-9))
             t_kill = time.monotonic_ns()

@@ -155,16 +155,18 @@ def _wait_truth(truth, watch: TruthWatch, done, timeout_s: float, what: str, err
 # ---- ArduCopter -----------------------------------------------------------------------------------------------
 
 
-def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float) -> dict:
+def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, config: Path | None = None) -> dict:
     """One healthy flight on the booted ArduCopter (``sitl`` :class:`sitl.harness.ardupilot.ArduPilotSitl`, ``gcs``
-    its :class:`sitl.harness.ardupilot_gcs.Gcs`): the daemon from before the take-off to after the disarm."""
+    its :class:`sitl.harness.ardupilot_gcs.Gcs`): the daemon (``config``, the shipped ArduPilot one by default) from
+    before the take-off to after the disarm.  With the script's reflex on, its per-second CUSUM peaks (BRF_RPK, of
+    its own threshold) and any reflex it fired are in the row too."""
     from sitl.harness.ardupilot import ArduPilotError
     from sitl.harness.ardupilot_flights import FORCE_DISARM, _on_the_ground_repaired, rest_down_m, start_daemon, take_off
 
     _on_the_ground_repaired(sitl, gcs)
     sitl.backend_request({"cmd": "wind", "wind_ned_m_s": list(plan.wind_ned_m_s), "gust_sd_m_s": plan.gust_sd_m_s,
                           "gust_seed": plan.gust_seed})  # fmt: skip
-    daemon = start_daemon(sitl, name=f"healthy{plan.index}")
+    daemon = start_daemon(sitl, name=f"healthy{plan.index}", **({} if config is None else {"config": config}))
     t_wall = time.monotonic()
     try:
         daemon.wait("vehicle_found", 30.0)
@@ -194,6 +196,9 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float) -> dict:
         daemon.stop()
         _on_the_ground_repaired(sitl, gcs, wait=False)
     out.update(daemon_verdict([e for _, e in daemon.events], threshold_s))
+    peaks = [v for t, v in gcs.named.get("BRF_RPK", []) if t >= t_wall]
+    out["reflex_peak_fraction_of_threshold"] = round(max(peaks), 3) if peaks else None
+    out["reflex_texts"] = [t for w, t in gcs.texts if w >= t_wall and t.startswith("BRF: reflex")]
     out["wall_s"] = round(time.monotonic() - t_wall, 1)
     return out
 
