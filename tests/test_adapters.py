@@ -161,6 +161,7 @@ def test_ardupilot_reflex_parameters_come_from_the_airframe_and_are_set_until_ec
     assert values["BRF_RFX_THR"] == pytest.approx(on.detection.reflex.cusum_threshold_s * 1e3)
     assert values["BRF_RFX_DRIFT"] == pytest.approx(on.detection.reflex.cusum_drift)
     assert values["BRF_RFX_HOLD"] == pytest.approx(on.detection.reflex.hold_s * 1e3)
+    assert values["BRF_RFX_MINH"] == on.detection.model.min_height_m == 0.5  # the gear's ground reaction is not in the model
     assert all((m.target_system, m.target_component, m.param_type) == (1, 1, d.MAV_PARAM_TYPE_REAL32) for m in sets)
     events = []
     for name, value in values.items():
@@ -177,8 +178,10 @@ def test_ardupilot_reflex_parameters_come_from_the_airframe_and_are_set_until_ec
     (done,) = ap.on_param(obj.name, obj.value)
     assert done.name == "reflex_configured" and done.params["BRF_RFX_ACC"] == pytest.approx(441.26, abs=0.01)
     assert ap.pending_requests(c) == [] and ap.on_param(obj.name, obj.value) == []  # said once
-    off = make_adapter("ardupilot", AP_SETTINGS, af)
-    assert AP_SETTINGS.detection.reflex.enabled is False
+    assert AP_SETTINGS.detection.reflex.enabled is True  # failsafe_ardupilot.toml ships it on
+    off = make_adapter(
+        "ardupilot", replace(on, detection=replace(on.detection, reflex=replace(on.detection.reflex, enabled=False))), af
+    )
     assert [(m.param_id, m.param_value) for m in parse(off.stream_requests(c)) if m.get_type() == "PARAM_SET"] == [
         ("BRF_RFX_EN", 0.0)
     ]

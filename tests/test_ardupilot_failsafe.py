@@ -73,32 +73,33 @@ def test_daemon_lands_real_arducopter_after_a_motor_failure(vehicle):
     r = fly_failure(sitl, gcs, 1)
     FIGURES.append(r)
     _acceptance(r, 1, sitl)
-
-
-def test_the_scripts_reflex_stops_the_pair_before_the_daemon_and_the_daemon_lands(vehicle):
-    """Issue 19's reflex: the daemon turns the script's detector on (BRF_RFX_*, from its airframe) and motor 1 fails.
-    The script names it from the IMU at ArduCopter's loop rate and stops motors 1 and 2 itself; the daemon acts on its
-    "BRF: reflex" text and lands.  The whole chain (the failure -> the first changed motor output, physics time) is
-    held against the same motor's plain flight in this module run (the daemon's detection over the link).
-
-    The fast setting (1 ms threshold, 0.3 drift) is flown here to measure the chain; it fired falsely in a hard
-    reversal (docs/results.md), so the shipped config keeps the reflex off."""
-    sitl, gcs = vehicle
-    plain = next((r for r in FIGURES if r.get("motor") == 1 and "case" not in r and "failure_to_output_ms" in r), None)
-    if plain is None:  # this test alone: the plain flight first, the baseline of the same run
-        plain = fly_failure(sitl, gcs, 1, name="plain1")
-        FIGURES.append(plain)
-    config = daemon_config(sitl.work_dir, "reflex", {"detection.reflex": {"enabled": True, "cusum_threshold_s": 0.001,
-                                                                          "cusum_drift": 0.3}})  # fmt: skip
-    r = fly_failure(sitl, gcs, 1, config=config, name="reflex1")
-    r["chain_ratio_to_plain"] = r["failure_to_output_ms"] / plain["failure_to_output_ms"]
-    FIGURES.append({"case": "reflex", **r})
-    assert r["reflex_configured"] is not None and r["reflex_configured"]["BRF_RFX_EN"] == 1.0, r
-    assert r["reflex_configured"]["BRF_RFX_ACC"] == pytest.approx(441.26, abs=0.01), r
+    # the reflex (failsafe_ardupilot.toml, detection.reflex): the script stopped the pair and the daemon took over
+    assert r["reflex_configured"]["BRF_RFX_EN"] == 1.0 and r["reflex_configured"]["BRF_RFX_ACC"] == pytest.approx(
+        441.26, abs=0.01
+    ), r
     assert r["reflex_texts"] and r["reflex_texts"][0].startswith("BRF: reflex: motor 1 lost, 1 and 2 off"), r
-    assert any("after the reflex" in t for t in r["script_texts"] + [t for _, t in gcs.texts]), r["script_texts"]
-    # measured 19.2 ms twice against 24.2-26.7 ms plain (20 Hz INS_GYRO_FILTER); the frames are 0.83 ms
-    assert r["failure_to_output_ms"] < plain["failure_to_output_ms"], (r["failure_to_output_ms"], plain["failure_to_output_ms"])
+    assert any("after the reflex" in t for _, t in gcs.texts), r["script_texts"]
+
+
+def test_the_scripts_reflex_shortens_the_chain_against_todays_path(vehicle):
+    """Issue 19's reflex, on by default in failsafe_ardupilot.toml: the daemon sets the script's detector (BRF_RFX_*,
+    from its airframe) and the script names the lost motor from the IMU at ArduCopter's loop rate and stops its pair
+    itself; the daemon acts on its "BRF: reflex" text and lands.  The whole chain (the failure -> the first changed
+    motor output, physics time) of the module's default motor-1 flight is held against today's path, the same motor
+    with the reflex off (the daemon's detection over the link), flown here in the same boot."""
+    sitl, gcs = vehicle
+    reflex = next((r for r in FIGURES if r.get("motor") == 1 and "case" not in r and "failure_to_output_ms" in r), None)
+    if reflex is None:  # this test alone
+        reflex = fly_failure(sitl, gcs, 1, name="reflex1")
+        FIGURES.append(reflex)
+    off = daemon_config(sitl.work_dir, "reflex_off", {"detection.reflex": {"enabled": False}})
+    r = fly_failure(sitl, gcs, 1, config=off, name="plain1")
+    FIGURES.append({"case": "reflex off (today's path)", **r})
+    ratio = reflex["failure_to_output_ms"] / r["failure_to_output_ms"]
+    FIGURES.append({"case": "chain, reflex over today's path", "ratio": ratio})
+    assert r["reflex_configured"] == {"BRF_RFX_EN": 0.0} and r["reflex_texts"] == [], r
+    # measured 16.7-18.3 ms with the reflex, 25.8-38.3 ms without; the frames are 0.83 ms
+    assert reflex["failure_to_output_ms"] < r["failure_to_output_ms"], (reflex["failure_to_output_ms"], r["failure_to_output_ms"])
     _acceptance(r, 1, sitl)
 
 
@@ -148,6 +149,9 @@ def test_a_hard_healthy_flight_in_gusts_never_engages_and_keeps_its_margin_on_re
     assert r["engagements"] == 0 and r["detections"] == [] and r["motor_degraded"] == [], r
     assert r["touchdown"] == "landed" and r["max_speed_m_s"] > 5.0, r
     assert r["judged_s"] > 20.0 and r["peak_fraction_of_threshold"] < 0.5, r  # measured: 0, one-sample loss 0.03
+    # the script's reflex judged the same flight (its BRF_RPK each second) and never fired; measured: 0
+    assert r["reflex_texts"] == [] and r["reflex_peak_fraction_of_threshold"] is not None, r
+    assert r["reflex_peak_fraction_of_threshold"] < 0.5, r
 
 
 def test_script_releases_the_motors_when_the_daemon_dies_mid_landing(vehicle):

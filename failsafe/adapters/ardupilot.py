@@ -55,7 +55,7 @@ class ArduPilotAdapter(Adapter):
 
     def __init__(self, settings, airframe=None):
         super().__init__(settings, airframe)
-        self.reflex = reflex_params(settings.detection.reflex, airframe)
+        self.reflex = reflex_params(settings.detection.reflex, airframe, settings.detection.model.min_height_m)
         self.reflex_heard: dict[str, float] = {}  # the vehicle's echo of each BRF_RFX_* value
         self.reflex_told = False
         self.engaged = False  # the script says it applies our commands
@@ -165,9 +165,10 @@ class ArduPilotAdapter(Adapter):
         return None
 
 
-def reflex_params(reflex, airframe) -> dict[str, float]:
-    """The script's BRF_RFX_* values for ``reflex`` (ReflexSettings) and the daemon's airframe; only BRF_RFX_EN 0 when
-    the reflex is off or there is no airframe to derive the model from."""
+def reflex_params(reflex, airframe, min_height_m: float) -> dict[str, float]:
+    """The script's BRF_RFX_* values for ``reflex`` (ReflexSettings), the daemon's airframe and the model detector's
+    minimum height (above home: ArduPilot's origin is the rest pose); only BRF_RFX_EN 0 when the reflex is off or
+    there is no airframe to derive the model from."""
     if not reflex.enabled or airframe is None:
         return {"BRF_RFX_EN": 0.0}
     motors = airframe.motors_by_number
@@ -181,5 +182,6 @@ def reflex_params(reflex, airframe) -> dict[str, float]:
         "BRF_RFX_THR": round(reflex.cusum_threshold_s * 1e3, 3),
         "BRF_RFX_DRIFT": reflex.cusum_drift,
         "BRF_RFX_HOLD": round(reflex.hold_s * 1e3, 3),
+        "BRF_RFX_MINH": min_height_m,
         "BRF_RFX_EN": 1.0,  # last: the model is in place before the script judges with it
     }

@@ -83,8 +83,8 @@ class ReflexSettings:
     outputs against the IMU at the autopilot's loop rate and stops the lost motor's pair itself, without the link."""
 
     enabled: bool = spec(default=False)
-    cusum_threshold_s: float = spec(ge=0.0005, le=0.1, unit="s", default=0.0015)
-    cusum_drift: float = spec(ge=0.05, le=1.0, default=0.6)
+    cusum_threshold_s: float = spec(ge=0.0001, le=0.1, unit="s", default=0.0005)
+    cusum_drift: float = spec(ge=0.05, le=1.0, default=0.3)
     hold_s: float = spec(ge=0.02, le=2.0, unit="s", default=0.2)
 
 

@@ -28,7 +28,8 @@
       (thrust-loss check, yaw-imbalance warning) are set, so that neither disarms nor fights the
       landing; both are restored at release (STATUSTEXT);
     * the reflex (BRF_RFX_EN 1, set by the companion with its airframe's BRF_RFX_ACC, _TUP, _TDN): while the
-      companion's HEARTBEAT is fresh and the vehicle flies on ArduPilot's own outputs, the script judges every
+      companion's HEARTBEAT is fresh and the vehicle flies on ArduPilot's own outputs more than BRF_RFX_MINH
+      above home (the gear's ground reaction at a touchdown reads as a lost motor), the script judges every
       new gyro sample of ins:get_gyro(0) against ArduPilot's motor outputs, as the companion's model detector
       does (failsafe/core/model_detector.py, roll and pitch): each output through the motor lag to a rotor
       speed, the roll and pitch accelerations they give (through the same 2-pole low-pass, INS_GYRO_FILTER at
@@ -50,7 +51,7 @@ local PARAM_KEY = 87 -- unique scripting parameter-table key
 local PREFIX = "BRF_"
 local MSGID = 139 -- SET_ACTUATOR_CONTROL_TARGET
 
-assert(param:add_table(PARAM_KEY, PREFIX, 13), "BRF: could not add the parameter table")
+assert(param:add_table(PARAM_KEY, PREFIX, 14), "BRF: could not add the parameter table")
 local function add(idx, name, default)
   assert(param:add_param(PARAM_KEY, idx, name, default), "BRF: could not add " .. PREFIX .. name)
   local p = Parameter()
@@ -148,10 +149,10 @@ local BRF_RFX_TDN = add(10, "RFX_TDN", 50)
   // @DisplayName: Birotor failsafe reflex threshold
   // @Description: CUSUM of (lost thrust fraction - BRF_RFX_DRIFT) x dt that names a lost motor
   // @Units: ms
-  // @Range: 0.5 100
+  // @Range: 0.1 100
   // @User: Advanced
 --]]
-local BRF_RFX_THR = add(11, "RFX_THR", 1.5)
+local BRF_RFX_THR = add(11, "RFX_THR", 0.5)
 --[[
   // @Param: BRF_RFX_DRIFT
   // @DisplayName: Birotor failsafe reflex drift
@@ -159,7 +160,7 @@ local BRF_RFX_THR = add(11, "RFX_THR", 1.5)
   // @Range: 0.05 1
   // @User: Advanced
 --]]
-local BRF_RFX_DRIFT = add(12, "RFX_DRIFT", 0.6)
+local BRF_RFX_DRIFT = add(12, "RFX_DRIFT", 0.3)
 --[[
   // @Param: BRF_RFX_HOLD
   // @DisplayName: Birotor failsafe reflex hold
@@ -169,6 +170,15 @@ local BRF_RFX_DRIFT = add(12, "RFX_DRIFT", 0.6)
   // @User: Advanced
 --]]
 local BRF_RFX_HOLD = add(13, "RFX_HOLD", 200)
+--[[
+  // @Param: BRF_RFX_MINH
+  // @DisplayName: Birotor failsafe reflex minimum height
+  // @Description: Below this height above home nothing is judged: the ground's reaction on the gear at touchdown and lift-off is not in the model and reads as a lost motor (the companion sets it from its detection.model.min_height_m)
+  // @Units: m
+  // @Range: 0 100
+  // @User: Advanced
+--]]
+local BRF_RFX_MINH = add(14, "RFX_MINH", 0.5)
 
 local MSGID_HEARTBEAT = 0
 local HEARTBEAT_FRESH_MS = 2500 -- the reflex acts only while the companion is heard (it sends 1 Hz HEARTBEATs)
@@ -276,6 +286,7 @@ local function reflex_ready(now)
   return not rfx_spent and BRF_RFX_EN:get() >= 1 and BRF_ENABLE:get() >= 1 and BRF_RFX_ACC:get() > 0 and not engaged and hold == nil
     and arming:is_armed() and not SRV_Channels:get_emergency_stop() and motors:get_spool_state() == 3
     and vehicle:get_likely_flying() and companion_heard_ms ~= nil and now - companion_heard_ms <= HEARTBEAT_FRESH_MS
+    and -(ahrs:get_relative_position_D_home() or 0.0) > BRF_RFX_MINH:get()
 end
 
 local function reflex_fire(k, now, mean_w2)
