@@ -62,6 +62,8 @@ def test_daemon_px4_dds_lands_after_a_motor_failure_in_our_physics(px4, mavsdk_s
     assert r["detection_latency_sim_ms"] < 100.0, r
     assert r["control_confirmed"] is not None, "PX4 never confirmed OFFBOARD"
     assert r["applied_after_detection_sim_ms"] is not None and r["applied_after_detection_sim_ms"] < 60.0, r
+    # issue 19: the whole chain, the failure -> PX4's first outputs with the pair stopped (measured 28.0 ms: 16 + 12)
+    assert r["failure_to_output_ms"] is not None and r["failure_to_output_ms"] < 80.0, r
     assert r["daemon_aborted"] is None, r
     assert r["dds_other_publisher"] is None and r["second_failure_out_of_scope"] is None, r
     assert r["vehicle_config"] is not None and r["vehicle_config"]["event"] == "vehicle_config_checked", r["vehicle_config"]

@@ -395,6 +395,8 @@ def fly_dds_failure(px4: Px4Sitl, action, daemon_port: int, motor: int, *, alt_m
         out["detection_latency_wall_ms"] = (t_det_mono - t_fail_mono) * 1e-6
         out["applied_after_detection_wall_ms"] = None if applied is None else (applied[0] - t_det_mono) * 1e-6
         out["applied_after_detection_sim_ms"] = None if applied is None else (applied[1] * 1e-6 - det["time_s"]) * 1e3
+        # the whole chain, in the simulator's time: the failure -> the first motor outputs with the pair stopped
+        out["failure_to_output_ms"] = None if applied is None else (applied[1] * 1e-6 - out["failure_sim_s"]) * 1e3
         fo = daemon.first("first_override")
         out["daemon_engage_latency_ms"] = None if fo is None else fo[1].get("engage_latency_ms")
         log(f"detected motor {det['motor']} ({det.get('source')}) {out['detection_latency_sim_ms']:.1f} ms sim after the failure; "
