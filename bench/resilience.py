@@ -3,6 +3,7 @@ impairment relay on the onboard link.  Prints one line per run and a table of N 
 
     .venv/bin/python bench/resilience.py loss --loss 0.2 --runs 10
     .venv/bin/python bench/resilience.py delay --runs 3           # 20 +- 10 ms, reordering, 10 % loss
+    .venv/bin/python bench/resilience.py delay --scenario hover_failure_x --runs 3   # the same, the product's airframe
     .venv/bin/python bench/resilience.py blackout --blackout 1.0 --runs 2
     .venv/bin/python bench/resilience.py link --delay-ms 20 --jitter-ms 10 --reorder --loss 0 --tau 0.05 --runs 3
     .venv/bin/python bench/resilience.py kill --after 3 --runs 2   # kill -9 mid-landing, restarted at once
@@ -56,8 +57,8 @@ def with_tau(sc, tau_s: float | None):
     return dataclasses.replace(sc, actuation=act)
 
 
-def impaired_run(link: LinkSpec, out: Path, tau_s: float | None = None) -> dict:
-    sc = with_tau(with_link(load_scenario(SCENARIO), link), tau_s)
+def impaired_run(link: LinkSpec, out: Path, tau_s: float | None = None, scenario: Path = SCENARIO) -> dict:
+    sc = with_tau(with_link(load_scenario(scenario), link), tau_s)
     report, _ = run_loopback(sc, out, lockstep=False, progress=lambda *a: None)
     evs = events(out)
     conf = first(evs, "control_confirmed")
@@ -237,6 +238,9 @@ def main() -> int:
         help="link: the direction(s) with the jitter and loss (the other gets the delay alone)",
     )
     ap.add_argument("--tau", type=float, default=None, help="motor time constant, s, up and down (default: the airframe's)")
+    ap.add_argument("--scenario", default="hover_failure",
+                    help="loss/delay/link/blackout/none: a shipped scenario (sitl/data/scenarios/NAME.toml); "
+                         "hover_failure_x is the product's airframe (issue 19's relay acceptance)")  # fmt: skip
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--seed0", type=int, default=1)
     ap.add_argument("--json", help="append each run's record here (JSON lines)")
@@ -284,7 +288,7 @@ def main() -> int:
                 label = f"{args.case} {args.after:g} s into the landing"
                 rec = process_run(args.case, args.after, seed, out, failsafe=args.failsafe)
             else:
-                rec = impaired_run(link, out, args.tau)
+                rec = impaired_run(link, out, args.tau, data_dir("sitl") / "scenarios" / f"{args.scenario}.toml")
         except Exception as exc:  # noqa: BLE001 - a failed run is a result too
             rec = {"outcome": f"error: {type(exc).__name__}: {str(exc)[:200]}"}
         rec.update(case=label, seed=seed, wall_s=round(time.monotonic() - t0, 1), out=str(out))
