@@ -414,7 +414,7 @@ def test_a_vehicle_its_file_does_not_describe_is_identified_from_px4s_ulog(px4, 
     # the yaw: not pinned down, so not written (the base file's stays, and its comment says why)
     assert got["written"]["inertia_diag_kg_m2"][2] == "base" and got["written"]["drag_coeff_n_m_s2"] == "base", got["written"]
     # the hover thrust ratio over the whole log: 1.1304 (-0.5 %) alone, and 1.1737 (+3.3 %, kT -3.8 % with it) in a
-    # clean-clone CI run of 2026-12-24 beside the other workers: the 3 % (for a plain take-off and hover) is
+    # clean-clone CI run of 2026-12-24 (cause not traced): the 3 % (for a plain take-off and hover) is
     # not met every time on PX4, so it is held to 5 % here
     assert got["hover_thrust_scale"]["value"] == pytest.approx(1 / 0.88, rel=0.05)
 
