@@ -18,10 +18,12 @@ import time
 import numpy as np
 import pytest
 
+from failsafe.model.airframe import load_airframe
+from failsafe.model.resources import data_file
 from sitl.harness.ardupilot import BUILD_HINT, SCRIPT, ArduPilotSitl, find_arducopter
 from sitl.harness.ardupilot_flights import fly_healthy, sim_wait
 from sitl.harness.ardupilot_gcs import Gcs, wait_ready_to_fly
-from sitl.harness.identification import ISSUE_18_PLANT
+from sitl.harness.identification import ISSUE_18_PLANT, issue_18_truth, relative_errors
 
 BINARY = find_arducopter()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(BINARY is None, reason=BUILD_HINT)]
@@ -184,9 +186,8 @@ def test_a_vehicle_its_file_does_not_describe_is_identified_from_arducopters_dat
     assert p.returncode == 0, p.stderr
     got = json.loads((tmp_path / "ap.json").read_text())
     ident = got["identified"]
-    truth = {"thrust_coeff_n_s2": 1.8e-5 * 0.88, "drag_coeff_n_m_s2": 8e-7, "inertia_diag_kg_m2": [3.4e-3 * 1.25, 3.4e-3 * 0.85, 4.7e-3 * 1.15],
-             "motor_time_constant_up_s": 0.045, "motor_time_constant_down_s": 0.070}  # fmt: skip
-    errors = {k: np.round(np.asarray(ident[k]["value"]) / np.asarray(t) - 1.0, 3).tolist() for k, t in truth.items()}
+    truth = issue_18_truth(load_airframe(data_file("failsafe", "airframes", "paper_x.toml")))
+    errors = relative_errors(ident, truth)
     RESULTS["identification_relative_errors"] = errors
     print("ArduCopter identification, relative errors:", json.dumps(errors), "hover:", got["hover_thrust_scale"])
     for key in ("thrust_coeff_n_s2", "motor_time_constant_up_s", "motor_time_constant_down_s"):

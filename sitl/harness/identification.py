@@ -48,6 +48,27 @@ ISSUE_18_PLANT = {"thrust_coeff_scale": 0.88, "inertia_scale": (1.25, 0.85, 1.15
                   "motor_time_constant_down_s": 0.070}  # fmt: skip
 
 
+def issue_18_truth(base) -> dict:
+    """What identification should find for :data:`ISSUE_18_PLANT` flown on ``base`` (an Airframe), under the airframe
+    file's keys (the report's ``identified``): kT scaled, kQ as the file's, the inertia scaled, the plant's lag."""
+    p = ISSUE_18_PLANT
+    return {
+        "thrust_coeff_n_s2": base.thrust_coeff_n_s2 * p["thrust_coeff_scale"],
+        "drag_coeff_n_m_s2": base.drag_coeff_n_m_s2,
+        "inertia_diag_kg_m2": [i * s for i, s in zip(base.inertia_diag_kg_m2, p["inertia_scale"])],
+        "motor_time_constant_up_s": p["motor_time_constant_up_s"],
+        "motor_time_constant_down_s": p["motor_time_constant_down_s"],
+    }
+
+
+def relative_errors(identified: dict, truth: dict) -> dict:
+    """Each ``truth`` key's identified value (a report's ``identified``: ``{key: {"value": ...}}``) over the truth,
+    less 1, to 0.1 %."""
+    import numpy as np
+
+    return {k: np.round(np.asarray(identified[k]["value"]) / np.asarray(t) - 1.0, 3).tolist() for k, t in truth.items()}
+
+
 def fly_identification(sc: Scenario, out_dir: str | Path, *, repeats: int = 1, hover_s: float = 20.0,
                        progress=print) -> Path:  # fmt: skip
     """Take off, hover ``hover_s`` (the hover-thrust acceptance's "plain take-off and 20 s hover"), fly the
