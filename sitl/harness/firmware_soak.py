@@ -161,12 +161,19 @@ def fly_ardupilot(sitl, gcs, plan: FlightPlan, threshold_s: float, *, config: Pa
     before the take-off to after the disarm.  With the script's reflex on, its per-second CUSUM peaks (BRF_RPK, of
     its own threshold) and any reflex it fired are in the row too."""
     from sitl.harness.ardupilot import ArduPilotError
-    from sitl.harness.ardupilot_flights import FORCE_DISARM, _on_the_ground_repaired, rest_down_m, start_daemon, take_off
+    from sitl.harness.ardupilot_flights import (
+        DAEMON_CONFIG,
+        FORCE_DISARM,
+        _on_the_ground_repaired,
+        rest_down_m,
+        start_daemon,
+        take_off,
+    )
 
     _on_the_ground_repaired(sitl, gcs)
     sitl.backend_request({"cmd": "wind", "wind_ned_m_s": list(plan.wind_ned_m_s), "gust_sd_m_s": plan.gust_sd_m_s,
                           "gust_seed": plan.gust_seed})  # fmt: skip
-    daemon = start_daemon(sitl, name=f"healthy{plan.index}", **({} if config is None else {"config": config}))
+    daemon = start_daemon(sitl, name=f"healthy{plan.index}", config=DAEMON_CONFIG if config is None else config)
     t_wall = time.monotonic()
     try:
         daemon.wait("vehicle_found", 30.0)

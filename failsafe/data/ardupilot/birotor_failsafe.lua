@@ -322,8 +322,16 @@ local function reflex_sample(now)
     return
   end
   local gx, gy = g:x(), g:y()
+  if rfx ~= nil and gx == rfx.gx and gy == rfx.gy then
+    return -- no new gyro sample since the last loop
+  end
   local t_us = micros()
-  local lo, hi = pwm_range()
+  local lo, hi
+  if rfx == nil then
+    lo, hi = pwm_range()
+  else
+    lo, hi = rfx.pwm_lo, rfx.pwm_hi
+  end
   local cmd = {}
   for i = 1, 4 do
     local p = SRV_Channels:get_output_pwm(32 + i)
@@ -336,12 +344,9 @@ local function reflex_sample(now)
   if rfx == nil then
     local rate = pget("SCHED_LOOP_RATE") or 400
     rfx = { t_us = t_us, gx = gx, gy = gy, w = { cmd[1], cmd[2], cmd[3], cmd[4] }, cmd = cmd,
-      cus = { 0, 0, 0, 0 }, bx = 0.0, by = 0.0, hover_w2 = nil, period_s = 1.0 / rate,
+      cus = { 0, 0, 0, 0 }, bx = 0.0, by = 0.0, hover_w2 = nil, period_s = 1.0 / rate, pwm_lo = lo, pwm_hi = hi,
       filt = lowpass_coefficients(rate, pget("INS_GYRO_FILTER")), fx = {}, fy = {} }
     return
-  end
-  if gx == rfx.gx and gy == rfx.gy then
-    return -- no new gyro sample since the last loop
   end
   local n = math.max(1, math.floor((t_us - rfx.t_us):tofloat() * 1e-6 / rfx.period_s + 0.5)) -- main-loop periods elapsed
   local dt = n * rfx.period_s
@@ -364,8 +369,8 @@ local function reflex_sample(now)
     ay = ay + COS[i] * w2[i]
   end
   local acc = BRF_RFX_ACC:get()
-  local pax, pay = acc * ax, acc * ay
-  for _ = 1, n do
+  local pax, pay
+  for _ = 1, n do -- the filter steps once per main-loop period, on the held prediction
     pax, pay = lowpass(rfx.filt, rfx.fx, acc * ax), lowpass(rfx.filt, rfx.fy, acc * ay)
   end
   local mean_w2 = sum_w2 / 4.0
